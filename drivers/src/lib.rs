@@ -1,0 +1,1 @@
+//! kprl hardware drivers. See the crate README.

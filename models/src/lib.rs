@@ -1,0 +1,1 @@
+//! kprl model building and checking.

@@ -1,0 +1,26 @@
+//! kprl runtime: the part of kprl that runs on the robot.
+//!
+//! - [`hal`]: the hardware-abstraction traits ([`hal::Camera`], [`hal::DriveBase`],
+//!   [`hal::Clock`]) that `drivers` (real hardware) and `sim_backend` (simulator) implement.
+//! - [`msg`]: the message types they exchange ([`msg::Frame`], [`msg::Action`], ...).
+//! - [`features`]: fixed-capacity keypoint features, mutual-nearest-neighbour matching, the
+//!   paper's 8-d per-match vectors, fusion weight and self-supervised reward.
+//! - [`perception`] / [`policy`]: the extractor and policy interfaces the loop calls.
+//! - [`control`]: the fixed-latency control loop.
+//! - [`config`]: the robot TOML configuration, validated.
+//! - [`stats`]: per-stage latency histograms and the run summary.
+//!
+//! This crate never names a driver or the simulator; binaries wire a backend into the loop.
+
+pub mod clock;
+pub mod config;
+pub mod control;
+pub mod features;
+pub mod hal;
+pub mod msg;
+pub mod perception;
+pub mod policy;
+pub mod stats;
+
+pub use hal::{Camera, Clock, DriveBase, HalError};
+pub use msg::{Action, Frame, Instant};

@@ -1,0 +1,67 @@
+//! The policy interface: matched-keypoint features + global descriptors in, an action out.
+//!
+//! The production policy is the KeypointRL network exported to ONNX and run by tract (issue:
+//! policy); it carries a recurrent hidden state, reset at the start of every episode.
+
+use crate::features::MatchSet;
+use crate::msg::Action;
+
+/// What the policy sees at one step (borrowed from the loop's preallocated buffers).
+#[derive(Clone, Copy, Debug)]
+pub struct PolicyInput<'a> {
+    pub matches: &'a MatchSet,
+    pub g_obs: &'a [f32],
+    pub g_goal: &'a [f32],
+    /// The paper's fusion weight for the global branch.
+    pub w_global: f32,
+}
+
+/// What the policy decided.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PolicyOutput {
+    /// Unnormalised action scores, indexed by [`Action::index`].
+    pub logits: [f32; Action::COUNT],
+    /// Critic's value estimate (0 when the policy has none).
+    pub value: f32,
+}
+
+impl PolicyOutput {
+    /// The greedy (deployment) action: argmax of the logits, ties to the lower index.
+    pub fn greedy_action(&self) -> Action {
+        let mut best = 0;
+        for i in 1..Action::COUNT {
+            if self.logits[i] > self.logits[best] {
+                best = i;
+            }
+        }
+        Action::ALL[best]
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PolicyError {
+    #[error("policy inference failed: {0}")]
+    Inference(&'static str),
+    #[error("policy produced non-finite logits")]
+    NonFinite,
+}
+
+pub trait Policy {
+    fn name(&self) -> &str;
+    /// Clears the recurrent state; called at the start of every episode.
+    fn reset(&mut self);
+    /// One step. Must not allocate.
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError>;
+}
+
+impl<T: Policy + ?Sized> Policy for Box<T> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn reset(&mut self) {
+        (**self).reset()
+    }
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        (**self).step(input, out)
+    }
+}

@@ -1,0 +1,1 @@
+//! kprl simulator backend.
