@@ -1,1 +1,448 @@
+//! Robot configuration: one TOML file, parsed with serde and validated.
+//!
+//! Unknown keys are rejected (serde `deny_unknown_fields`), and every number is checked
+//! against an allowed range; errors name the key (`control.latency_ms`) and the range, so
+//! a user can fix the file without reading code. Every key has a default, so an empty file
+//! (or no file) is a valid configuration for the simulator.
 
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// What to do when perception + policy finish after the command deadline `t0 + L`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OverrunPolicy {
+    /// Stop the base and end the run with a fault (exit code 4).
+    Stop,
+    /// Do not issue this step's command; count it and go on with a fresh frame.
+    Skip,
+}
+
+/// ODrive CAN Simple firmware generation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum OdriveProtocol {
+    #[serde(rename = "odrive-v0.6")]
+    V06,
+    #[serde(rename = "odrive-v0.5")]
+    V05,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub robot: RobotConfig,
+    pub camera: CameraConfig,
+    pub can: CanConfig,
+    pub models: ModelsConfig,
+    pub control: ControlConfig,
+}
+
+/// Geometry of the differential-drive base.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// Wheel radius in metres.
+    pub wheel_radius_m: f64,
+    /// Distance between the two wheel contact points in metres.
+    pub track_width_m: f64,
+    /// Wheel surface speed limit in m/s (the action profiles never exceed it).
+    pub max_wheel_speed_mps: f64,
+    /// Robot footprint radius in metres (the simulator's agent radius is 0.1 m).
+    pub radius_m: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    /// V4L2 device path (robot backend only).
+    pub device: String,
+    /// Capture size requested from the device; frames are resized to the model input.
+    pub width: i64,
+    pub height: i64,
+    pub fps: i64,
+    /// A frame older than this (or no frame at all) is a camera fault: the base is stopped.
+    pub timeout_ms: i64,
+    /// Horizontal field of view in degrees (the method was trained at 90).
+    pub hfov_deg: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CanConfig {
+    pub protocol: OdriveProtocol,
+    /// ODrive node id of the left and right wheel axes (0..=63).
+    pub left_node_id: i64,
+    pub right_node_id: i64,
+    /// Right wheel spins the other way for forward motion on most bases.
+    pub right_inverted: bool,
+    /// Rate at which velocity setpoints are streamed during a motion.
+    pub command_rate_hz: i64,
+    /// No heartbeat from a node for this long is a drive fault.
+    pub heartbeat_timeout_ms: i64,
+    /// Drive-side watchdog configured at start-up: the drive stops itself if kprl goes silent.
+    pub drive_watchdog_ms: i64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsConfig {
+    /// Extractor: a path to an ONNX file meeting the extractor contract, or
+    /// `builtin:patch` (the placeholder patch extractor, until the ONNX extractor is built).
+    pub extractor: String,
+    /// Policy: a path to an ONNX policy file, or `builtin:servo` (the placeholder policy).
+    pub policy: String,
+    /// Model input size; camera frames are resized to it.
+    pub input_width: i64,
+    pub input_height: i64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Latency budget L: the command is issued at exactly t0 + L after the frame capture t0.
+    pub latency_ms: f64,
+    /// How long before the deadline the loop stops sleeping and spins (OS wake-up slack).
+    pub spin_us: i64,
+    pub overrun_policy: OverrunPolicy,
+    /// Step limit per episode.
+    pub max_steps: i64,
+    /// How often the loop polls the base while a motion runs.
+    pub motion_poll_ms: f64,
+    /// Lowe ratio for the mutual-nearest-neighbour matcher.
+    pub match_ratio: f64,
+    /// Self-decided arrival (no oracle on a robot): stop when this many keypoints match.
+    pub arrival_min_matches: i64,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        RobotConfig {
+            wheel_radius_m: 0.05,
+            track_width_m: 0.30,
+            max_wheel_speed_mps: 0.5,
+            radius_m: 0.1,
+        }
+    }
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            device: "/dev/video0".into(),
+            width: 640,
+            height: 480,
+            fps: 30,
+            timeout_ms: 500,
+            hfov_deg: 90.0,
+        }
+    }
+}
+
+impl Default for CanConfig {
+    fn default() -> Self {
+        CanConfig {
+            protocol: OdriveProtocol::V06,
+            left_node_id: 0,
+            right_node_id: 1,
+            right_inverted: true,
+            command_rate_hz: 50,
+            heartbeat_timeout_ms: 300,
+            drive_watchdog_ms: 250,
+        }
+    }
+}
+
+impl Default for ModelsConfig {
+    fn default() -> Self {
+        ModelsConfig {
+            extractor: "builtin:patch".into(),
+            policy: "builtin:servo".into(),
+            input_width: 160,
+            input_height: 120,
+        }
+    }
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            latency_ms: 20.0,
+            spin_us: 200,
+            overrun_policy: OverrunPolicy::Skip,
+            max_steps: 500,
+            motion_poll_ms: 5.0,
+            match_ratio: 0.8,
+            arrival_min_matches: 15,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("config {origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("config {origin}: {}", .problems.join("; "))]
+    Invalid {
+        origin: String,
+        problems: Vec<String>,
+    },
+}
+
+impl Config {
+    /// Reads and validates a TOML file.
+    pub fn from_file(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Parses and validates TOML text; `origin` names it in errors (a path, or "<default>").
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_string(),
+            // toml's message already quotes the offending key and line; keep it one block.
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        cfg.validate().map_err(|problems| ConfigError::Invalid {
+            origin: origin.to_string(),
+            problems,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Checks every value against its allowed range; returns one message per bad key.
+    pub fn validate(&self) -> Result<(), Vec<String>> {
+        let mut p = Vec::new();
+        let r = &self.robot;
+        range_f(
+            &mut p,
+            "robot.wheel_radius_m",
+            r.wheel_radius_m,
+            0.005,
+            1.0,
+            "m",
+        );
+        range_f(
+            &mut p,
+            "robot.track_width_m",
+            r.track_width_m,
+            0.05,
+            3.0,
+            "m",
+        );
+        range_f(
+            &mut p,
+            "robot.max_wheel_speed_mps",
+            r.max_wheel_speed_mps,
+            0.01,
+            5.0,
+            "m/s",
+        );
+        range_f(&mut p, "robot.radius_m", r.radius_m, 0.02, 2.0, "m");
+        let c = &self.camera;
+        if c.device.is_empty() {
+            p.push(
+                "camera.device is empty: give a V4L2 device path such as \"/dev/video0\"".into(),
+            );
+        }
+        range_i(&mut p, "camera.width", c.width, 16, 8192, "px");
+        range_i(&mut p, "camera.height", c.height, 16, 8192, "px");
+        range_i(&mut p, "camera.fps", c.fps, 1, 1000, "Hz");
+        range_i(&mut p, "camera.timeout_ms", c.timeout_ms, 10, 60_000, "ms");
+        range_f(&mut p, "camera.hfov_deg", c.hfov_deg, 20.0, 179.0, "deg");
+        let n = &self.can;
+        range_i(&mut p, "can.left_node_id", n.left_node_id, 0, 63, "");
+        range_i(&mut p, "can.right_node_id", n.right_node_id, 0, 63, "");
+        if n.left_node_id == n.right_node_id {
+            p.push(format!(
+                "can.left_node_id and can.right_node_id are both {}: each axis needs its own node id",
+                n.left_node_id
+            ));
+        }
+        range_i(
+            &mut p,
+            "can.command_rate_hz",
+            n.command_rate_hz,
+            5,
+            1000,
+            "Hz",
+        );
+        range_i(
+            &mut p,
+            "can.heartbeat_timeout_ms",
+            n.heartbeat_timeout_ms,
+            20,
+            10_000,
+            "ms",
+        );
+        range_i(
+            &mut p,
+            "can.drive_watchdog_ms",
+            n.drive_watchdog_ms,
+            20,
+            10_000,
+            "ms",
+        );
+        let m = &self.models;
+        if m.extractor.is_empty() {
+            p.push("models.extractor is empty: give an ONNX path or \"builtin:patch\"".into());
+        }
+        if m.policy.is_empty() {
+            p.push("models.policy is empty: give an ONNX path or \"builtin:servo\"".into());
+        }
+        range_i(&mut p, "models.input_width", m.input_width, 32, 1024, "px");
+        range_i(
+            &mut p,
+            "models.input_height",
+            m.input_height,
+            32,
+            1024,
+            "px",
+        );
+        for (key, v) in [
+            ("models.input_width", m.input_width),
+            ("models.input_height", m.input_height),
+        ] {
+            if v % 8 != 0 {
+                p.push(format!(
+                    "{key} = {v} must be a multiple of 8 (the extractor works on 8x8 cells)"
+                ));
+            }
+        }
+        let l = &self.control;
+        range_f(
+            &mut p,
+            "control.latency_ms",
+            l.latency_ms,
+            0.1,
+            10_000.0,
+            "ms",
+        );
+        range_i(&mut p, "control.spin_us", l.spin_us, 0, 10_000, "us");
+        range_i(&mut p, "control.max_steps", l.max_steps, 1, 1_000_000, "");
+        range_f(
+            &mut p,
+            "control.motion_poll_ms",
+            l.motion_poll_ms,
+            0.1,
+            1000.0,
+            "ms",
+        );
+        range_f(&mut p, "control.match_ratio", l.match_ratio, 0.1, 1.0, "");
+        range_i(
+            &mut p,
+            "control.arrival_min_matches",
+            l.arrival_min_matches,
+            1,
+            crate::features::MAX_KEYPOINTS as i64,
+            "",
+        );
+        if p.is_empty() {
+            Ok(())
+        } else {
+            Err(p)
+        }
+    }
+
+    /// The effective configuration as TOML (what `kprl-run --print-config` shows).
+    pub fn to_toml(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(s, "# kprl effective configuration");
+        s.push_str(
+            &toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot print: {e}\n")),
+        );
+        s
+    }
+}
+
+fn range_f(p: &mut Vec<String>, key: &str, v: f64, lo: f64, hi: f64, unit: &str) {
+    if !(v.is_finite() && v >= lo && v <= hi) {
+        p.push(
+            format!("{key} = {v} is out of range: allowed {lo} ..= {hi} {unit}")
+                .trim_end()
+                .to_string(),
+        );
+    }
+}
+
+fn range_i(p: &mut Vec<String>, key: &str, v: i64, lo: i64, hi: i64, unit: &str) {
+    if v < lo || v > hi {
+        p.push(
+            format!("{key} = {v} is out of range: allowed {lo} ..= {hi} {unit}")
+                .trim_end()
+                .to_string(),
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_is_the_default_and_valid() {
+        let c = Config::from_toml_str("", "<test>").unwrap();
+        assert_eq!(c, Config::default());
+    }
+
+    #[test]
+    fn unknown_key_is_rejected_by_name() {
+        let e = Config::from_toml_str("[control]\nlatency_msec = 5\n", "robot.toml").unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("latency_msec"), "{msg}");
+        assert!(msg.contains("robot.toml"), "{msg}");
+        let e = Config::from_toml_str("[camra]\n", "x").unwrap_err();
+        assert!(e.to_string().contains("camra"), "{e}");
+    }
+
+    #[test]
+    fn negative_latency_names_key_and_range() {
+        let e = Config::from_toml_str("[control]\nlatency_ms = -5\n", "robot.toml").unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("control.latency_ms = -5"), "{msg}");
+        assert!(msg.contains("allowed 0.1 ..= 10000 ms"), "{msg}");
+    }
+
+    #[test]
+    fn several_problems_are_all_reported() {
+        let text = "[can]\nleft_node_id = 70\nright_node_id = 70\n[models]\ninput_width = 100\n";
+        let msg = Config::from_toml_str(text, "x").unwrap_err().to_string();
+        assert!(
+            msg.contains("can.left_node_id = 70 is out of range"),
+            "{msg}"
+        );
+        assert!(msg.contains("both 70"), "{msg}");
+        assert!(
+            msg.contains("models.input_width = 100 must be a multiple of 8"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn bad_enum_value_is_named() {
+        let msg = Config::from_toml_str("[control]\noverrun_policy = \"ignore\"\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("ignore") && msg.contains("stop") && msg.contains("skip"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn printed_config_parses_back_identically() {
+        let mut c = Config::default();
+        c.control.latency_ms = 33.5;
+        c.control.overrun_policy = OverrunPolicy::Stop;
+        let text = c.to_toml();
+        assert_eq!(Config::from_toml_str(&text, "printed").unwrap(), c);
+    }
+}

@@ -1,1 +1,401 @@
+//! The fixed-latency control loop.
+//!
+//! One step: capture a frame at `t0`; extract features; match against the goal; policy;
+//! then issue the command at exactly `t0 + L` (sleep, then spin to the deadline), and wait
+//! for the base to finish the motion. If the work ends after `t0 + L` the step is an
+//! *overrun*: it is counted and handled by [`OverrunPolicy`] — never silently.
+//!
+//! Invariants:
+//! - Every buffer the step touches is allocated in [`ControlLoop::new`]; `step` does not
+//!   allocate (tested with a counting allocator in `tests/loop_alloc.rs`).
+//! - Any error from any stage, an overrun under `stop`, a motion timeout or a stop request
+//!   (Ctrl-C) ends the episode with [`DriveBase::stop`] called before the error is returned.
+//! - Only the loop talks to the drive base.
 
+use crate::config::{Config, OverrunPolicy};
+use crate::features::{
+    fusion_weight, match_features, DescriptorCode, Features, MatchSet, MAX_KEYPOINTS,
+};
+use crate::hal::{Camera, Clock, DriveBase, HalError};
+use crate::msg::{Action, Frame, Instant, MotionReport};
+use crate::perception::{Extractor, PerceptionError};
+use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+use crate::stats::{LoopStats, Stage};
+use core::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// Loop settings (from `[control]` in the config).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LoopConfig {
+    /// Latency budget L from capture to command.
+    pub latency: Duration,
+    /// Spin for this long before the deadline instead of sleeping.
+    pub spin: Duration,
+    pub overrun: OverrunPolicy,
+    pub max_steps: u32,
+    /// Poll period while waiting for a motion to finish.
+    pub motion_poll: Duration,
+    pub match_ratio: f32,
+}
+
+impl LoopConfig {
+    pub fn from_config(cfg: &Config) -> Self {
+        let c = &cfg.control;
+        LoopConfig {
+            latency: Duration::from_secs_f64(c.latency_ms / 1e3),
+            spin: Duration::from_micros(c.spin_us as u64),
+            overrun: c.overrun_policy,
+            max_steps: c.max_steps as u32,
+            motion_poll: Duration::from_secs_f64(c.motion_poll_ms / 1e3),
+            match_ratio: c.match_ratio as f32,
+        }
+    }
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self::from_config(&Config::default())
+    }
+}
+
+/// Why an episode ended with a fault. The base has been stopped when this is returned.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum LoopError {
+    #[error("camera: {0}")]
+    Camera(HalError),
+    #[error("drive base: {0}")]
+    Base(HalError),
+    #[error("{0}")]
+    Perception(PerceptionError),
+    #[error("{0}")]
+    Policy(PolicyError),
+    #[error("deadline overrun at step {step}: work ended {late_ns} ns after t0 + L (overrun_policy = stop)")]
+    Overrun { step: u32, late_ns: u64 },
+    #[error("motion did not finish within {timeout_ms} ms")]
+    MotionTimeout { timeout_ms: u64 },
+    #[error("stop requested (Ctrl-C)")]
+    Interrupted,
+}
+
+impl LoopError {
+    /// True for errors that come from hardware (camera, base), as opposed to models or policy.
+    pub fn is_hardware(&self) -> bool {
+        matches!(
+            self,
+            LoopError::Camera(_) | LoopError::Base(_) | LoopError::MotionTimeout { .. }
+        )
+    }
+}
+
+/// What the loop knows after the policy ran, before the command is issued.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepRecord {
+    pub step: u32,
+    pub t0: Instant,
+    pub n_match: usize,
+    pub w_global: f32,
+    pub output: PolicyOutput,
+    pub action: Option<Action>,
+}
+
+/// Decides whether the agent has arrived: the simulator's oracle in evaluation, or a
+/// keypoint rule on a robot (no success signal exists there).
+pub trait ArrivalCheck {
+    fn arrived(&mut self, record: &StepRecord) -> bool;
+}
+
+/// Self-decided arrival: stop when at least `min_matches` keypoints match the goal image
+/// (the published deployed variant of the method uses 15).
+#[derive(Clone, Copy, Debug)]
+pub struct MatchCountArrival {
+    pub min_matches: usize,
+}
+
+impl ArrivalCheck for MatchCountArrival {
+    fn arrived(&mut self, record: &StepRecord) -> bool {
+        record.n_match >= self.min_matches
+    }
+}
+
+/// Never arrives (run to `max_steps`).
+pub struct NeverArrive;
+impl ArrivalCheck for NeverArrive {
+    fn arrived(&mut self, _: &StepRecord) -> bool {
+        false
+    }
+}
+
+/// How one step ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepOutcome {
+    /// The command was issued and the motion finished.
+    Moved,
+    /// The work overran the deadline; under `skip` no command was issued.
+    Skipped,
+    /// The arrival check fired; no command was issued.
+    Arrived,
+}
+
+/// How an episode ended (without a fault).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EpisodeReport {
+    pub steps: u32,
+    pub arrived: bool,
+    pub skipped: u32,
+    pub collisions: u32,
+    /// Summed distance of the executed motions (odometry or simulator), metres.
+    pub path_length_m: f64,
+}
+
+/// The control loop over a camera `C`, a drive base `D`, a clock `K`, an extractor `E` and
+/// a policy `P`.
+pub struct ControlLoop<C, D, K, E, P> {
+    pub camera: C,
+    pub base: D,
+    pub clock: K,
+    pub extractor: E,
+    pub policy: P,
+    pub cfg: LoopConfig,
+    pub stats: LoopStats,
+    stop_requested: Arc<AtomicBool>,
+    code: DescriptorCode,
+    frame: Frame,
+    obs: Box<Features>,
+    goal: Box<Features>,
+    matches: Box<MatchSet>,
+    last: StepRecord,
+}
+
+impl<C, D, K, E, P> ControlLoop<C, D, K, E, P>
+where
+    C: Camera,
+    D: DriveBase,
+    K: Clock,
+    E: Extractor,
+    P: Policy,
+{
+    /// Allocates every buffer the loop needs. `stop_requested` is the Ctrl-C flag: when it
+    /// becomes true, the loop stops the base and returns [`LoopError::Interrupted`].
+    pub fn new(
+        camera: C,
+        base: D,
+        clock: K,
+        extractor: E,
+        policy: P,
+        cfg: LoopConfig,
+        stop_requested: Arc<AtomicBool>,
+    ) -> Result<Self, HalError> {
+        let (w, h) = camera.resolution();
+        let (ew, eh) = extractor.input_size();
+        if (w, h) != (ew, eh) {
+            return Err(HalError::FrameSize {
+                expected_w: ew,
+                expected_h: eh,
+                got_w: w,
+                got_h: h,
+            });
+        }
+        let d = extractor.desc_dim();
+        Ok(ControlLoop {
+            code: DescriptorCode::default_for(d),
+            frame: Frame::new(w, h),
+            obs: Features::boxed(w, h, d),
+            goal: Features::boxed(w, h, d),
+            matches: Box::default(),
+            last: StepRecord::default(),
+            camera,
+            base,
+            clock,
+            extractor,
+            policy,
+            cfg,
+            stats: LoopStats::new(),
+            stop_requested,
+        })
+    }
+
+    /// Uses a fitted descriptor projection for the 3-d code (e.g. from the extractor file).
+    pub fn set_descriptor_code(&mut self, code: DescriptorCode) {
+        self.code = code;
+    }
+
+    /// The last step's record (for logging and recording).
+    pub fn last_step(&self) -> &StepRecord {
+        &self.last
+    }
+
+    /// The most recent observation frame.
+    pub fn frame(&self) -> &Frame {
+        &self.frame
+    }
+
+    pub fn matches(&self) -> &MatchSet {
+        &self.matches
+    }
+
+    /// Extracts the goal image's features (once per episode) and resets the policy state.
+    pub fn begin_episode(&mut self, goal_image: &Frame) -> Result<(), LoopError> {
+        self.extractor
+            .extract(goal_image, &mut self.goal)
+            .map_err(LoopError::Perception)?;
+        self.policy.reset();
+        Ok(())
+    }
+
+    /// Runs one episode to arrival or `max_steps`. On any fault the base is stopped first.
+    pub fn run_episode(
+        &mut self,
+        goal_image: &Frame,
+        arrival: &mut dyn ArrivalCheck,
+    ) -> Result<EpisodeReport, LoopError> {
+        let result = self.run_episode_inner(goal_image, arrival);
+        // Stop at the end of every episode, faulted or not: the wheels never keep a setpoint
+        // past the loop's control. A stop error during fault handling must not hide the fault.
+        let stopped = self.base.stop();
+        match result {
+            Ok(report) => stopped.map(|_| report).map_err(LoopError::Base),
+            Err(e) => Err(e),
+        }
+    }
+
+    fn run_episode_inner(
+        &mut self,
+        goal_image: &Frame,
+        arrival: &mut dyn ArrivalCheck,
+    ) -> Result<EpisodeReport, LoopError> {
+        self.begin_episode(goal_image)?;
+        let mut report = EpisodeReport::default();
+        for step in 0..self.cfg.max_steps {
+            let (outcome, motion) = self.step(step, arrival)?;
+            report.steps = step + 1;
+            match outcome {
+                StepOutcome::Arrived => {
+                    report.arrived = true;
+                    break;
+                }
+                StepOutcome::Skipped => report.skipped += 1,
+                StepOutcome::Moved => {
+                    report.path_length_m += motion.distance_m;
+                    report.collisions += motion.collided as u32;
+                }
+            }
+        }
+        Ok(report)
+    }
+
+    fn check_stop_request(&mut self) -> Result<(), LoopError> {
+        if self.stop_requested.load(Ordering::Relaxed) {
+            return Err(LoopError::Interrupted);
+        }
+        Ok(())
+    }
+
+    /// One control step. Callers other than `run_episode` must call [`Self::begin_episode`]
+    /// first and [`DriveBase::stop`] after an error.
+    pub fn step(
+        &mut self,
+        step: u32,
+        arrival: &mut dyn ArrivalCheck,
+    ) -> Result<(StepOutcome, MotionReport), LoopError> {
+        self.check_stop_request()?;
+        self.stats.steps += 1;
+        let t0 = self.clock.now();
+        self.camera
+            .capture(&mut self.frame)
+            .map_err(LoopError::Camera)?;
+        let t1 = self.clock.now();
+        self.extractor
+            .extract(&self.frame, &mut self.obs)
+            .map_err(LoopError::Perception)?;
+        let t2 = self.clock.now();
+        match_features(
+            &self.obs,
+            &self.goal,
+            &self.code,
+            self.cfg.match_ratio,
+            &mut self.matches,
+        );
+        let n_match = self.matches.n_match();
+        let w_global = fusion_weight(&self.obs.global, &self.goal.global, n_match, MAX_KEYPOINTS);
+        let t3 = self.clock.now();
+        let mut output = PolicyOutput::default();
+        let input = PolicyInput {
+            matches: &self.matches,
+            g_obs: &self.obs.global,
+            g_goal: &self.goal.global,
+            w_global,
+        };
+        self.policy
+            .step(&input, &mut output)
+            .map_err(LoopError::Policy)?;
+        if output.logits.iter().any(|v| !v.is_finite()) {
+            return Err(LoopError::Policy(PolicyError::NonFinite));
+        }
+        let t4 = self.clock.now();
+        self.stats.record(Stage::Capture, t1.0 - t0.0);
+        self.stats.record(Stage::Extract, t2.0 - t1.0);
+        self.stats.record(Stage::Match, t3.0 - t2.0);
+        self.stats.record(Stage::Policy, t4.0 - t3.0);
+        self.stats.record(Stage::Work, t4.0 - t0.0);
+
+        let action = output.greedy_action();
+        self.last = StepRecord {
+            step,
+            t0,
+            n_match,
+            w_global,
+            output,
+            action: None,
+        };
+        if arrival.arrived(&self.last) {
+            return Ok((StepOutcome::Arrived, MotionReport::default()));
+        }
+
+        let deadline = t0 + self.cfg.latency;
+        if t4 > deadline {
+            let late_ns = t4.0 - deadline.0;
+            self.stats.overruns += 1;
+            self.stats.worst_overrun_ns = self.stats.worst_overrun_ns.max(late_ns);
+            match self.cfg.overrun {
+                OverrunPolicy::Stop => return Err(LoopError::Overrun { step, late_ns }),
+                OverrunPolicy::Skip => {
+                    self.stats.skipped += 1;
+                    return Ok((StepOutcome::Skipped, MotionReport::default()));
+                }
+            }
+        }
+        self.clock.sleep_until(deadline, self.cfg.spin);
+        self.check_stop_request()?;
+        let t_issue = self.clock.now();
+        self.base.execute(action).map_err(LoopError::Base)?;
+        let t5 = self.clock.now();
+        self.stats
+            .record_jitter(t_issue.signed_nanos_since(deadline));
+        self.stats.record(Stage::Command, t5.0 - t_issue.0);
+        self.stats.commands += 1;
+        self.last.action = Some(action);
+
+        let motion = self.wait_motion(t5)?;
+        Ok((StepOutcome::Moved, motion))
+    }
+
+    /// Polls the base until the motion finishes; a stop request or a timeout ends it.
+    fn wait_motion(&mut self, started: Instant) -> Result<MotionReport, LoopError> {
+        let timeout = self.base.motion_timeout();
+        loop {
+            let now = self.clock.now();
+            if let Some(report) = self.base.poll_motion(now).map_err(LoopError::Base)? {
+                return Ok(report);
+            }
+            self.check_stop_request()?;
+            if now.saturating_since(started) > timeout {
+                return Err(LoopError::MotionTimeout {
+                    timeout_ms: timeout.as_millis() as u64,
+                });
+            }
+            self.clock
+                .sleep_until(now + self.cfg.motion_poll, Duration::ZERO);
+        }
+    }
+}

@@ -19,6 +19,7 @@ pub mod features;
 pub mod hal;
 pub mod msg;
 pub mod perception;
+pub mod placeholder;
 pub mod policy;
 pub mod stats;
 

@@ -1,0 +1,361 @@
+//! PLACEHOLDER perception and policy, used until the ONNX extractor (XFeat) and the trained
+//! KeypointRL policy are available. They are real, allocation-free code — a Shi-Tomasi
+//! corner detector with patch descriptors, and a hand-written visual-servo rule — so the loop,
+//! timing, matching and CLI run end to end, but they are not the method. Their names
+//! (`placeholder-patch`, `placeholder-servo`) appear in every run summary.
+
+use crate::features::{Features, Keypoint, MAX_KEYPOINTS};
+use crate::msg::{Action, Frame};
+use crate::perception::{Extractor, PerceptionError};
+use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+
+/// Descriptor: 8x8 luma samples at stride 2 around the corner (a 16x16 window).
+const PATCH_SAMPLES: usize = 8;
+const PATCH_STRIDE: usize = 2;
+const BORDER: usize = PATCH_SAMPLES * PATCH_STRIDE / 2 + 1;
+const NMS_RADIUS: usize = 4;
+const GLOBAL_GRID: usize = 8;
+
+/// PLACEHOLDER extractor: Shi-Tomasi corners (5x5 structure tensor), NMS radius 4, top-48,
+/// mean-free L2-normalised 64-d patch descriptors, and an 8x8 block-mean global descriptor.
+pub struct PatchExtractor {
+    width: usize,
+    height: usize,
+    luma: Vec<f32>,
+    gxx: Vec<f32>,
+    gyy: Vec<f32>,
+    gxy: Vec<f32>,
+    tmp: Vec<f32>,
+    score: Vec<f32>,
+}
+
+impl PatchExtractor {
+    pub const NAME: &'static str = "placeholder-patch";
+
+    pub fn new(width: u32, height: u32) -> Self {
+        let n = width as usize * height as usize;
+        PatchExtractor {
+            width: width as usize,
+            height: height as usize,
+            luma: vec![0.0; n],
+            gxx: vec![0.0; n],
+            gyy: vec![0.0; n],
+            gxy: vec![0.0; n],
+            tmp: vec![0.0; n],
+            score: vec![0.0; n],
+        }
+    }
+
+    /// 5-tap box filter, horizontal then vertical, in place through `tmp`.
+    fn box5(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
+        for y in 0..h {
+            let row = &buf[y * w..(y + 1) * w];
+            let out = &mut tmp[y * w..(y + 1) * w];
+            for x in 2..w.saturating_sub(2) {
+                out[x] = row[x - 2] + row[x - 1] + row[x] + row[x + 1] + row[x + 2];
+            }
+        }
+        for y in 2..h.saturating_sub(2) {
+            for x in 0..w {
+                buf[y * w + x] = tmp[(y - 2) * w + x]
+                    + tmp[(y - 1) * w + x]
+                    + tmp[y * w + x]
+                    + tmp[(y + 1) * w + x]
+                    + tmp[(y + 2) * w + x];
+            }
+        }
+    }
+}
+
+impl Extractor for PatchExtractor {
+    fn name(&self) -> &str {
+        Self::NAME
+    }
+    fn input_size(&self) -> (u32, u32) {
+        (self.width as u32, self.height as u32)
+    }
+    fn desc_dim(&self) -> usize {
+        PATCH_SAMPLES * PATCH_SAMPLES
+    }
+    fn global_dim(&self) -> usize {
+        GLOBAL_GRID * GLOBAL_GRID
+    }
+
+    fn extract(&mut self, frame: &Frame, out: &mut Features) -> Result<(), PerceptionError> {
+        let (w, h) = (self.width, self.height);
+        if frame.width as usize != w || frame.height as usize != h {
+            return Err(PerceptionError::InputSize {
+                expected_w: w as u32,
+                expected_h: h as u32,
+                got_w: frame.width,
+                got_h: frame.height,
+            });
+        }
+        out.clear();
+        out.width = w as u32;
+        out.height = h as u32;
+        out.desc_dim = self.desc_dim();
+        for (i, px) in frame.rgb.chunks_exact(3).enumerate() {
+            self.luma[i] =
+                (0.299 * px[0] as f32 + 0.587 * px[1] as f32 + 0.114 * px[2] as f32) / 255.0;
+        }
+        // Structure tensor from central differences.
+        let l = &self.luma;
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let i = y * w + x;
+                let gx = l[i + 1] - l[i - 1];
+                let gy = l[i + w] - l[i - w];
+                self.gxx[i] = gx * gx;
+                self.gyy[i] = gy * gy;
+                self.gxy[i] = gx * gy;
+            }
+        }
+        Self::box5(&mut self.gxx, &mut self.tmp, w, h);
+        Self::box5(&mut self.gyy, &mut self.tmp, w, h);
+        Self::box5(&mut self.gxy, &mut self.tmp, w, h);
+        let mut max_score = 0.0f32;
+        for i in 0..w * h {
+            let (a, c, b) = (self.gxx[i], self.gyy[i], self.gxy[i]);
+            let half = 0.5 * (a - c);
+            let s = 0.5 * (a + c) - (half * half + b * b).sqrt();
+            self.score[i] = s;
+            max_score = max_score.max(s);
+        }
+        if max_score <= 0.0 {
+            global_descriptor(&self.luma, w, h, out);
+            return Ok(());
+        }
+        // NMS + top-48, kept sorted by descending score in fixed storage.
+        let threshold = max_score * 0.01;
+        let mut best: heapless::Vec<(f32, u16, u16), MAX_KEYPOINTS> = heapless::Vec::new();
+        let r = NMS_RADIUS;
+        for y in BORDER..h - BORDER {
+            for x in BORDER..w - BORDER {
+                let s = self.score[y * w + x];
+                if s < threshold || (best.is_full() && s <= best[best.len() - 1].0) {
+                    continue;
+                }
+                let mut is_max = true;
+                'nms: for yy in y - r..=y + r {
+                    for xx in x - r..=x + r {
+                        let t = self.score[yy * w + xx];
+                        // Ties broken by position so exactly one pixel of a plateau survives.
+                        if t > s || (t == s && (yy, xx) < (y, x)) {
+                            is_max = false;
+                            break 'nms;
+                        }
+                    }
+                }
+                if !is_max {
+                    continue;
+                }
+                if best.is_full() {
+                    best.pop();
+                }
+                let pos = best.iter().position(|b| b.0 < s).unwrap_or(best.len());
+                let _ = best.insert(pos, (s, x as u16, y as u16));
+            }
+        }
+        for &(s, x, y) in &best {
+            let mut k = Keypoint {
+                x: x as f32,
+                y: y as f32,
+                score: (s / max_score).clamp(0.0, 1.0),
+                ..Default::default()
+            };
+            let (x0, y0) = (x as usize - PATCH_SAMPLES, y as usize - PATCH_SAMPLES);
+            let mut mean = 0.0;
+            for j in 0..PATCH_SAMPLES {
+                for i in 0..PATCH_SAMPLES {
+                    let v = self.luma[(y0 + j * PATCH_STRIDE) * w + x0 + i * PATCH_STRIDE];
+                    k.desc[j * PATCH_SAMPLES + i] = v;
+                    mean += v;
+                }
+            }
+            let d = PATCH_SAMPLES * PATCH_SAMPLES;
+            mean /= d as f32;
+            let mut norm = 0.0;
+            for v in &mut k.desc[..d] {
+                *v -= mean;
+                norm += *v * *v;
+            }
+            let norm = norm.sqrt().max(1e-6);
+            for v in &mut k.desc[..d] {
+                *v /= norm;
+            }
+            let _ = out.keypoints.push(k);
+        }
+        global_descriptor(&self.luma, w, h, out);
+        Ok(())
+    }
+}
+
+/// 8x8 block means of luma, mean-free and L2-normalised.
+fn global_descriptor(luma: &[f32], w: usize, h: usize, out: &mut Features) {
+    let (bw, bh) = (w / GLOBAL_GRID, h / GLOBAL_GRID);
+    let mut g = [0.0f32; GLOBAL_GRID * GLOBAL_GRID];
+    for (gi, v) in g.iter_mut().enumerate() {
+        let (gx, gy) = (gi % GLOBAL_GRID, gi / GLOBAL_GRID);
+        let mut s = 0.0;
+        for y in gy * bh..(gy + 1) * bh {
+            for x in gx * bw..(gx + 1) * bw {
+                s += luma[y * w + x];
+            }
+        }
+        *v = s / (bw * bh).max(1) as f32;
+    }
+    let mean = g.iter().sum::<f32>() / g.len() as f32;
+    let norm = g
+        .iter()
+        .map(|v| (v - mean) * (v - mean))
+        .sum::<f32>()
+        .sqrt()
+        .max(1e-6);
+    out.global.clear();
+    for v in g {
+        let _ = out.global.push((v - mean) / norm);
+    }
+}
+
+/// PLACEHOLDER policy: a hand-written visual-servo rule on the matches, not a learned policy.
+/// With at least 3 matches it turns toward the goal's keypoint displacement and otherwise
+/// moves forward; with fewer it explores (forward a few steps, then a turn).
+#[derive(Default)]
+pub struct ServoPolicy {
+    steps_without_matches: u32,
+}
+
+impl ServoPolicy {
+    pub const NAME: &'static str = "placeholder-servo";
+}
+
+impl Policy for ServoPolicy {
+    fn name(&self) -> &str {
+        Self::NAME
+    }
+    fn reset(&mut self) {
+        self.steps_without_matches = 0;
+    }
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        let m = input.matches;
+        let n = m.n_match();
+        let mut logits = [0.0f32; Action::COUNT];
+        if n >= 3 {
+            self.steps_without_matches = 0;
+            // du = goal_x - obs_x: positive means the scene must shift right in the image,
+            // which a left (counter-clockwise) turn does.
+            let du: f32 = m.rows[..n].iter().map(|r| r[2]).sum::<f32>() / n as f32;
+            if du > 0.05 {
+                logits[Action::TurnLeft.index()] = 1.0;
+            } else if du < -0.05 {
+                logits[Action::TurnRight.index()] = 1.0;
+            } else {
+                logits[Action::Forward.index()] = 1.0;
+            }
+        } else {
+            self.steps_without_matches += 1;
+            let phase = self.steps_without_matches % 8;
+            let a = if phase < 4 {
+                Action::Forward
+            } else {
+                Action::TurnLeft
+            };
+            logits[a.index()] = 1.0;
+        }
+        out.logits = logits;
+        out.value = 0.0;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::{match_features, DescriptorCode, MatchSet};
+
+    /// A deterministic textured image: overlapping rectangles of pseudo-random grey levels.
+    pub(crate) fn textured(w: u32, h: u32, shift_x: i32) -> Frame {
+        let mut f = Frame::new(w, h);
+        let mut seed = 12345u32;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            seed >> 8
+        };
+        let mut rects = Vec::new();
+        for _ in 0..60 {
+            let (x, y) = ((rnd() % (w + 40)) as i32 - 20, (rnd() % h) as i32);
+            let (rw, rh) = ((rnd() % 30 + 5) as i32, (rnd() % 30 + 5) as i32);
+            rects.push((x, y, rw, rh, (rnd() % 256) as u8));
+        }
+        for y in 0..h as i32 {
+            for x in 0..w as i32 {
+                let sx = x - shift_x;
+                let mut v = 128u8;
+                for &(rx, ry, rw, rh, c) in &rects {
+                    if sx >= rx && sx < rx + rw && y >= ry && y < ry + rh {
+                        v = c;
+                    }
+                }
+                let i = ((y as u32 * w + x as u32) * 3) as usize;
+                f.rgb[i..i + 3].copy_from_slice(&[v, v, v]);
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn patch_extractor_matches_a_shifted_image_at_the_true_shift() {
+        let (w, h) = (160, 120);
+        let mut ex = PatchExtractor::new(w, h);
+        let a = textured(w, h, 0);
+        let b = textured(w, h, 6);
+        let mut fa = Features::boxed(w, h, 64);
+        let mut fb = Features::boxed(w, h, 64);
+        ex.extract(&a, &mut fa).unwrap();
+        ex.extract(&b, &mut fb).unwrap();
+        assert!(
+            fa.keypoints.len() >= 40,
+            "only {} keypoints",
+            fa.keypoints.len()
+        );
+        let mut m = MatchSet::default();
+        match_features(&fa, &fb, &DescriptorCode::default_for(64), 0.8, &mut m);
+        assert!(m.n_match() >= 15, "only {} matches", m.n_match());
+        let good = m
+            .pairs
+            .iter()
+            .filter(|p| {
+                let (ka, kb) = (
+                    &fa.keypoints[p.obs as usize],
+                    &fb.keypoints[p.goal as usize],
+                );
+                (kb.x - ka.x - 6.0).abs() <= 1.0 && (kb.y - ka.y).abs() <= 1.0
+            })
+            .count();
+        assert!(
+            good * 10 >= m.n_match() * 8,
+            "{good} of {} at the true shift",
+            m.n_match()
+        );
+        // Global descriptor of an image and a small shift of it are close; of a different
+        // image far.
+        let d_same = crate::features::cosine_distance(&fa.global, &fb.global);
+        let mut flat = Frame::new(w, h);
+        for (i, v) in flat.rgb.iter_mut().enumerate() {
+            *v = ((i / 3) % w as usize * 255 / w as usize) as u8;
+        }
+        let mut ff = Features::boxed(w, h, 64);
+        ex.extract(&flat, &mut ff).unwrap();
+        let d_other = crate::features::cosine_distance(&fa.global, &ff.global);
+        assert!(d_same < d_other, "same {d_same} other {d_other}");
+    }
+
+    #[test]
+    fn wrong_frame_size_is_an_error_not_a_panic() {
+        let mut ex = PatchExtractor::new(160, 120);
+        let mut f = Features::boxed(160, 120, 64);
+        let e = ex.extract(&Frame::new(64, 64), &mut f).unwrap_err();
+        assert!(matches!(e, PerceptionError::InputSize { got_w: 64, .. }));
+    }
+}
