@@ -18,6 +18,7 @@ pub mod control;
 pub mod features;
 pub mod hal;
 pub mod msg;
+pub mod onnx_extractor;
 pub mod perception;
 pub mod placeholder;
 pub mod policy;

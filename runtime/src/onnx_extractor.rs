@@ -1,0 +1,732 @@
+//! The ONNX keypoint extractor, run by tract, with allocation-free post-processing.
+//!
+//! Any ONNX file that meets [`contract`] can be loaded with [`OnnxExtractor::load`]; the
+//! default one is XFeat, written by `kprl-models build-xfeat`. Loading checks the contract
+//! and refuses a file with a missing input or output, or a wrong shape, naming it.
+//!
+//! Per frame ([`Extractor::extract`]): the RGB frame is turned into BT.601 luma in [0, 1]
+//! (the graph's `image` input), the graph runs in one tract state kept for the extractor's
+//! life, then [`PostProcess`] does in plain Rust, in buffers allocated at load:
+//! cell softmax over the 65 logits (64 cells + dustbin) and depth-to-space to a full-size
+//! probability map, NMS (a pixel is kept when it equals the max of its
+//! `(2r+1) x (2r+1)` window, r = 2 by default, as XFeat's 5x5 max-pool NMS) and threshold,
+//! score = probability x bilinear reliability (`heatmap`), the top-k (k <= 48), bilinear
+//! sampling of the per-cell L2-normalised `feats` and a final L2 normalisation.
+//! Sampling positions follow XFeat's `InterpolateSparse2d` (grid `2 x / (W - 1) - 1`,
+//! `align_corners=False`, zero padding), so scores and descriptors match the reference code
+//! (which samples descriptors bicubically; we sample bilinearly).
+//!
+//! Post-processing never allocates; tract's own inference allocates its intermediate tensors.
+
+use std::path::Path;
+
+use heapless::Vec as HVec;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_hir::infer::Factoid;
+use tract_onnx::tract_core::plan::SimpleState;
+
+use crate::features::{Features, Keypoint, MAX_DESC_DIM, MAX_GLOBAL_DIM, MAX_KEYPOINTS};
+use crate::msg::Frame;
+use crate::perception::{Extractor, PerceptionError};
+
+/// The names, shapes and metadata an extractor ONNX file must have.
+///
+/// - input `image`: f32 `[1, 1, H, W]`, BT.601 luma / 255 (so in [0, 1]), row-major;
+/// - output `keypoints`: f32 `[1, 65, H/8, W/8]`, logits of the 64 pixels of each 8x8 cell
+///   (channel `ky * 8 + kx`) plus a dustbin (channel 64), before softmax;
+/// - output `heatmap`: f32 `[1, 1, H/8, W/8]`, reliability in [0, 1];
+/// - output `feats`: f32 `[1, D, H/8, W/8]`, dense local descriptors, D <= 64;
+/// - optional output `global`: f32 `[1, G]`, L2-normalised global descriptor, G <= 4096.
+///
+/// `metadata_props` (all strings): [`META_CONTRACT`] = [`CONTRACT_VERSION`] (checked when
+/// present), [`META_INPUT_WIDTH`] / [`META_INPUT_HEIGHT`] (fix the input size; else the input's
+/// static shape is used), [`META_COLOUR`] = [`COLOUR_GRAY`] (checked when present),
+/// [`META_NAME`] (the extractor's name), and informational [`META_VERSION`],
+/// [`META_DESC_DIM`], [`META_GLOBAL_DIM`], [`META_CELL`], [`META_WEIGHTS_SOURCE`],
+/// [`META_WEIGHTS_LICENCE`].
+pub mod contract {
+    pub const CONTRACT_VERSION: &str = "kprl-extractor/1";
+    pub const INPUT: &str = "image";
+    pub const OUT_FEATS: &str = "feats";
+    pub const OUT_KEYPOINTS: &str = "keypoints";
+    pub const OUT_HEATMAP: &str = "heatmap";
+    pub const OUT_GLOBAL: &str = "global";
+    /// Cell size of the keypoint head (pixels per side).
+    pub const CELL: usize = 8;
+    /// Keypoint logits per cell: 64 pixels + dustbin.
+    pub const CELL_LOGITS: usize = CELL * CELL + 1;
+
+    pub const META_CONTRACT: &str = "kprl.contract";
+    pub const META_NAME: &str = "kprl.name";
+    pub const META_VERSION: &str = "kprl.version";
+    pub const META_INPUT_WIDTH: &str = "kprl.input_width";
+    pub const META_INPUT_HEIGHT: &str = "kprl.input_height";
+    pub const META_COLOUR: &str = "kprl.input_colour";
+    pub const META_DESC_DIM: &str = "kprl.desc_dim";
+    pub const META_GLOBAL_DIM: &str = "kprl.global_dim";
+    pub const META_CELL: &str = "kprl.cell";
+    pub const META_WEIGHTS_SOURCE: &str = "kprl.weights_source";
+    pub const META_WEIGHTS_LICENCE: &str = "kprl.weights_licence";
+    /// The only colour format of contract 1: BT.601 luma / 255, one channel.
+    pub const COLOUR_GRAY: &str = "gray: BT.601 luma / 255 in [0, 1], NCHW [1, 1, H, W]";
+}
+
+/// Post-processing settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OnnxExtractorConfig {
+    /// Minimum keypoint probability (XFeat: 0.05).
+    pub threshold: f32,
+    /// NMS window half-size in pixels: a window of `(2r+1)^2` (XFeat: 2, i.e. 5x5).
+    pub nms_radius: usize,
+    /// Keypoints kept, at most [`MAX_KEYPOINTS`].
+    pub max_keypoints: usize,
+    /// Overrides the name from the file's metadata (e.g. "xfeat-int8").
+    pub name: Option<String>,
+}
+
+impl Default for OnnxExtractorConfig {
+    fn default() -> Self {
+        OnnxExtractorConfig {
+            threshold: 0.05,
+            nms_radius: 2,
+            max_keypoints: MAX_KEYPOINTS,
+            name: None,
+        }
+    }
+}
+
+/// Why an extractor file was refused at start-up.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("{path}: cannot load ONNX model: {msg}")]
+    Tract { path: String, msg: String },
+    #[error("{path}: no input named {name:?} (inputs: {found:?}); see runtime::onnx_extractor::contract")]
+    MissingInput {
+        path: String,
+        name: &'static str,
+        found: Vec<String>,
+    },
+    #[error("{path}: no output named {name:?} (outputs: {found:?}); see runtime::onnx_extractor::contract")]
+    MissingOutput {
+        path: String,
+        name: &'static str,
+        found: Vec<String>,
+    },
+    #[error("{path}: {name} has shape {got}, expected {expected}")]
+    Shape {
+        path: String,
+        name: &'static str,
+        expected: String,
+        got: String,
+    },
+    #[error("{path}: metadata {key}: {msg}")]
+    Metadata {
+        path: String,
+        key: &'static str,
+        msg: String,
+    },
+    #[error("extractor config: {0}")]
+    Config(String),
+}
+
+/// Allocation-free post-processing of the graph's outputs into [`Features`].
+#[derive(Clone, Debug)]
+pub struct PostProcess {
+    width: usize,
+    height: usize,
+    desc_dim: usize,
+    cfg: OnnxExtractorConfig,
+    /// Full-resolution keypoint probability, `height x width`.
+    prob: Vec<f32>,
+}
+
+/// A candidate keypoint: score and pixel index.
+#[derive(Clone, Copy, Debug)]
+struct Cand {
+    score: f32,
+    idx: u32,
+}
+
+impl PostProcess {
+    /// Buffers for `width x height` inputs (multiples of [`contract::CELL`]).
+    pub fn new(
+        width: usize,
+        height: usize,
+        desc_dim: usize,
+        cfg: OnnxExtractorConfig,
+    ) -> Result<Self, LoadError> {
+        if width == 0 || height == 0 || width % contract::CELL != 0 || height % contract::CELL != 0
+        {
+            return Err(LoadError::Config(format!(
+                "input {width}x{height} is not a positive multiple of {}",
+                contract::CELL
+            )));
+        }
+        if desc_dim == 0 || desc_dim > MAX_DESC_DIM {
+            return Err(LoadError::Config(format!(
+                "descriptor dimension {desc_dim} not in 1..={MAX_DESC_DIM}"
+            )));
+        }
+        if cfg.max_keypoints == 0 || cfg.max_keypoints > MAX_KEYPOINTS {
+            return Err(LoadError::Config(format!(
+                "max_keypoints {} not in 1..={MAX_KEYPOINTS}",
+                cfg.max_keypoints
+            )));
+        }
+        if !(cfg.threshold.is_finite() && cfg.threshold >= 0.0) {
+            return Err(LoadError::Config(format!("threshold {}", cfg.threshold)));
+        }
+        Ok(PostProcess {
+            width,
+            height,
+            desc_dim,
+            cfg,
+            prob: vec![0.0; width * height],
+        })
+    }
+
+    /// Cell grid size `(wc, hc)`.
+    pub fn grid(&self) -> (usize, usize) {
+        (self.width / contract::CELL, self.height / contract::CELL)
+    }
+
+    /// The full-resolution keypoint probability of the last [`Self::run`].
+    pub fn probability(&self) -> &[f32] {
+        &self.prob
+    }
+
+    /// Turns `logits [65, hc, wc]`, `heatmap [hc, wc]` and `feats [D, hc, wc]` (NCHW, batch 1)
+    /// into keypoints in `out` (cleared first, global untouched). Never allocates.
+    pub fn run(
+        &mut self,
+        logits: &[f32],
+        heatmap: &[f32],
+        feats: &[f32],
+        out: &mut Features,
+    ) -> Result<(), PerceptionError> {
+        let (wc, hc) = self.grid();
+        let n = wc * hc;
+        if logits.len() != contract::CELL_LOGITS * n {
+            return Err(PerceptionError::BadOutput("keypoints: wrong element count"));
+        }
+        if heatmap.len() != n {
+            return Err(PerceptionError::BadOutput("heatmap: wrong element count"));
+        }
+        if feats.len() != self.desc_dim * n {
+            return Err(PerceptionError::BadOutput("feats: wrong element count"));
+        }
+        self.softmax_depth_to_space(logits, wc, hc);
+        let mut top: HVec<Cand, MAX_KEYPOINTS> = HVec::new();
+        self.nms_top_k(heatmap, &mut top);
+
+        out.keypoints.clear();
+        out.width = self.width as u32;
+        out.height = self.height as u32;
+        out.desc_dim = self.desc_dim;
+        for c in &top {
+            let x = (c.idx as usize % self.width) as f32;
+            let y = (c.idx as usize / self.width) as f32;
+            let mut k = Keypoint {
+                x,
+                y,
+                score: c.score,
+                ..Default::default()
+            };
+            self.sample_descriptor(feats, x, y, &mut k.desc);
+            let _ = out.keypoints.push(k);
+        }
+        Ok(())
+    }
+
+    /// Softmax over each cell's 65 logits, dustbin dropped, written to the pixel grid.
+    fn softmax_depth_to_space(&mut self, logits: &[f32], wc: usize, hc: usize) {
+        let n = wc * hc;
+        let mut e = [0.0f32; contract::CELL_LOGITS];
+        for cy in 0..hc {
+            for cx in 0..wc {
+                let cell = cy * wc + cx;
+                let mut m = f32::NEG_INFINITY;
+                for (c, v) in e.iter_mut().enumerate() {
+                    *v = logits[c * n + cell];
+                    m = m.max(*v);
+                }
+                let mut sum = 0.0;
+                for v in e.iter_mut() {
+                    *v = (*v - m).exp();
+                    sum += *v;
+                }
+                let inv = 1.0 / sum;
+                for ky in 0..contract::CELL {
+                    let row = (cy * contract::CELL + ky) * self.width + cx * contract::CELL;
+                    let src = &e[ky * contract::CELL..(ky + 1) * contract::CELL];
+                    for (d, s) in self.prob[row..row + contract::CELL].iter_mut().zip(src) {
+                        *d = s * inv;
+                    }
+                }
+            }
+        }
+    }
+
+    /// NMS + threshold, score with reliability, keep the best `max_keypoints` (score
+    /// descending, pixel index ascending on ties).
+    fn nms_top_k(&self, heatmap: &[f32], top: &mut HVec<Cand, MAX_KEYPOINTS>) {
+        let (w, h) = (self.width, self.height);
+        let r = self.cfg.nms_radius;
+        let k = self.cfg.max_keypoints;
+        for y in 0..h {
+            let (y0, y1) = (y.saturating_sub(r), (y + r).min(h - 1));
+            for x in 0..w {
+                let p = self.prob[y * w + x];
+                if p <= self.cfg.threshold {
+                    continue;
+                }
+                let (x0, x1) = (x.saturating_sub(r), (x + r).min(w - 1));
+                let mut is_max = true;
+                'win: for yy in y0..=y1 {
+                    for &q in &self.prob[yy * w + x0..=yy * w + x1] {
+                        if q > p {
+                            is_max = false;
+                            break 'win;
+                        }
+                    }
+                }
+                if !is_max {
+                    continue;
+                }
+                let rel = self.sample_map(heatmap, 0, x as f32, y as f32);
+                let score = p * rel;
+                let cand = Cand {
+                    score,
+                    idx: (y * w + x) as u32,
+                };
+                insert_top(top, cand, k);
+            }
+        }
+    }
+
+    /// Bilinear sample of channel `ch` of a `[C, hc, wc]` map at pixel `(x, y)`, XFeat's
+    /// grid mapping, zero padding.
+    #[inline]
+    fn sample_map(&self, map: &[f32], ch: usize, x: f32, y: f32) -> f32 {
+        let (wc, hc) = self.grid();
+        let mut acc = 0.0;
+        for (ix, iy, wgt) in self.taps(x, y) {
+            if let (Some(ix), Some(iy)) = (ix, iy) {
+                acc += wgt * map[ch * wc * hc + iy * wc + ix];
+            }
+        }
+        acc
+    }
+
+    /// The four bilinear taps `(col, row, weight)` at pixel `(x, y)` on the cell grid;
+    /// `None` where the tap falls outside (zero padding).
+    #[inline]
+    fn taps(&self, x: f32, y: f32) -> [(Option<usize>, Option<usize>, f32); 4] {
+        let (wc, hc) = self.grid();
+        // grid_sample(align_corners=False) of g = 2 x / (W - 1) - 1: ix = ((g + 1) wc - 1) / 2.
+        let fx = x * wc as f32 / (self.width as f32 - 1.0).max(1.0) - 0.5;
+        let fy = y * hc as f32 / (self.height as f32 - 1.0).max(1.0) - 0.5;
+        let (x0, y0) = (fx.floor(), fy.floor());
+        let (ax, ay) = (fx - x0, fy - y0);
+        let idx = |v: f32, n: usize| {
+            if v >= 0.0 && (v as usize) < n {
+                Some(v as usize)
+            } else {
+                None
+            }
+        };
+        let (cx0, cx1) = (idx(x0, wc), idx(x0 + 1.0, wc));
+        let (cy0, cy1) = (idx(y0, hc), idx(y0 + 1.0, hc));
+        [
+            (cx0, cy0, (1.0 - ax) * (1.0 - ay)),
+            (cx1, cy0, ax * (1.0 - ay)),
+            (cx0, cy1, (1.0 - ax) * ay),
+            (cx1, cy1, ax * ay),
+        ]
+    }
+
+    /// Bilinear sample of the per-cell L2-normalised `feats` at `(x, y)`, L2-normalised.
+    fn sample_descriptor(&self, feats: &[f32], x: f32, y: f32, desc: &mut [f32; MAX_DESC_DIM]) {
+        let (wc, hc) = self.grid();
+        let plane = wc * hc;
+        let d = self.desc_dim;
+        desc.fill(0.0);
+        for (ix, iy, wgt) in self.taps(x, y) {
+            let (Some(ix), Some(iy)) = (ix, iy) else {
+                continue;
+            };
+            if wgt == 0.0 {
+                continue;
+            }
+            let cell = iy * wc + ix;
+            let norm = (0..d)
+                .map(|c| feats[c * plane + cell] * feats[c * plane + cell])
+                .sum::<f32>()
+                .sqrt()
+                .max(1e-12);
+            let s = wgt / norm;
+            for (c, v) in desc[..d].iter_mut().enumerate() {
+                *v += s * feats[c * plane + cell];
+            }
+        }
+        let norm = desc[..d].iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        for v in &mut desc[..d] {
+            *v /= norm;
+        }
+    }
+}
+
+/// Inserts `c` into `top` (sorted by score descending) keeping at most `k` entries.
+#[inline]
+fn insert_top(top: &mut HVec<Cand, MAX_KEYPOINTS>, c: Cand, k: usize) {
+    if top.len() == k {
+        match top.last() {
+            Some(last) if c.score > last.score => {
+                top.pop();
+            }
+            _ => return,
+        }
+    }
+    let pos = top
+        .iter()
+        .position(|t| c.score > t.score)
+        .unwrap_or(top.len());
+    let _ = top.insert(pos, c);
+}
+
+/// An ONNX extractor run by tract. See the module docs.
+pub struct OnnxExtractor {
+    name: String,
+    width: u32,
+    height: u32,
+    desc_dim: usize,
+    global_dim: usize,
+    state: TypedSimpleState,
+    /// Output indices of `keypoints`, `heatmap`, `feats`, `global`.
+    outputs: [Option<usize>; 4],
+    gray: Vec<f32>,
+    post: PostProcess,
+}
+
+impl std::fmt::Debug for OnnxExtractor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OnnxExtractor")
+            .field("name", &self.name)
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("desc_dim", &self.desc_dim)
+            .field("global_dim", &self.global_dim)
+            .finish()
+    }
+}
+
+fn shape_str(f: &TypedFact) -> String {
+    format!("{:?}", f.shape.iter().map(|d| d.to_string()).collect::<Vec<_>>())
+}
+
+fn concrete(f: &TypedFact) -> Option<Vec<usize>> {
+    f.shape.as_concrete().map(|s| s.to_vec())
+}
+
+impl OnnxExtractor {
+    /// Loads, checks and optimises the extractor at `path` (see [`contract`]).
+    pub fn load(path: impl AsRef<Path>, cfg: &OnnxExtractorConfig) -> Result<Self, LoadError> {
+        let path = path.as_ref();
+        let p = path.display().to_string();
+        let tract_err = |e: TractError| LoadError::Tract {
+            path: p.clone(),
+            msg: format!("{e:#}"),
+        };
+        let model = tract_onnx::onnx().model_for_path(path).map_err(tract_err)?;
+        let props: Vec<(String, String)> = model
+            .properties
+            .iter()
+            .filter_map(|(k, t)| {
+                let key = k.strip_prefix("onnx.metadata_props.")?;
+                let v = t.try_as_plain_ram().ok()?.to_scalar::<String>().ok()?;
+                Some((key.to_string(), v.clone()))
+            })
+            .collect();
+        let meta = |key: &str| -> Option<String> {
+            props.iter().find(|(k, _)| k == key).map(|(_, v)| v.clone())
+        };
+        if let Some(v) = meta(contract::META_CONTRACT) {
+            if v != contract::CONTRACT_VERSION {
+                return Err(LoadError::Metadata {
+                    path: p,
+                    key: contract::META_CONTRACT,
+                    msg: format!("{v:?}, this runtime reads {:?}", contract::CONTRACT_VERSION),
+                });
+            }
+        }
+        if let Some(v) = meta(contract::META_COLOUR) {
+            if v != contract::COLOUR_GRAY {
+                return Err(LoadError::Metadata {
+                    path: p,
+                    key: contract::META_COLOUR,
+                    msg: format!("{v:?}, this runtime feeds {:?}", contract::COLOUR_GRAY),
+                });
+            }
+        }
+
+        // The input.
+        let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
+        let in_names: Vec<String> = inputs.iter().map(|o| model.node(o.node).name.clone()).collect();
+        let Some(in_ix) = in_names.iter().position(|n| n == contract::INPUT) else {
+            return Err(LoadError::MissingInput {
+                path: p,
+                name: contract::INPUT,
+                found: in_names,
+            });
+        };
+        if inputs.len() != 1 {
+            return Err(LoadError::Shape {
+                path: p,
+                name: contract::INPUT,
+                expected: "the only input".into(),
+                got: format!("one of {} inputs {in_names:?}", inputs.len()),
+            });
+        }
+        let parse = |key: &'static str| -> Result<Option<usize>, LoadError> {
+            meta(key)
+                .map(|v| {
+                    v.trim().parse::<usize>().map_err(|_| LoadError::Metadata {
+                        path: p.clone(),
+                        key,
+                        msg: format!("{v:?} is not an integer"),
+                    })
+                })
+                .transpose()
+        };
+        let (mw, mh) = (parse(contract::META_INPUT_WIDTH)?, parse(contract::META_INPUT_HEIGHT)?);
+        let (w, h) = match (mw, mh) {
+            (Some(w), Some(h)) => (w, h),
+            _ => {
+                // Fall back to the input's static shape.
+                let f = model.input_fact(in_ix).map_err(tract_err)?;
+                let dims: Option<Vec<usize>> = f
+                    .shape
+                    .dims()
+                    .map(|d| d.concretize().and_then(|d| d.as_i64()).map(|d| d as usize))
+                    .collect();
+                match dims.as_deref() {
+                    Some([1, 1, h, w]) => (*w, *h),
+                    _ => {
+                        return Err(LoadError::Shape {
+                            path: p,
+                            name: contract::INPUT,
+                            expected: "[1, 1, H, W] (or metadata kprl.input_width/height)".into(),
+                            got: format!("{:?}", f.shape),
+                        })
+                    }
+                }
+            }
+        };
+        let model = model
+            .with_input_fact(in_ix, f32::fact([1, 1, h, w]).into())
+            .map_err(tract_err)?;
+        let model = model.into_optimized().map_err(tract_err)?;
+
+        // The outputs, by label.
+        let outs = model.output_outlets().map_err(tract_err)?.to_vec();
+        let out_names: Vec<String> = outs
+            .iter()
+            .map(|o| {
+                model
+                    .outlet_label(*o)
+                    .map(str::to_string)
+                    .unwrap_or_else(|| model.node(o.node).name.clone())
+            })
+            .collect();
+        let find = |name: &'static str| out_names.iter().position(|n| n == name);
+        let (wc, hc) = (w / contract::CELL, h / contract::CELL);
+        let mut outputs = [None; 4];
+        let mut desc_dim = 0;
+        let mut global_dim = 0;
+        for (slot, name) in [
+            contract::OUT_KEYPOINTS,
+            contract::OUT_HEATMAP,
+            contract::OUT_FEATS,
+            contract::OUT_GLOBAL,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let Some(ix) = find(name) else {
+                if name == contract::OUT_GLOBAL {
+                    continue;
+                }
+                return Err(LoadError::MissingOutput {
+                    path: p,
+                    name,
+                    found: out_names,
+                });
+            };
+            let fact = model.outlet_fact(outs[ix]).map_err(tract_err)?;
+            let got = concrete(fact);
+            let ok = match (name, got.as_deref()) {
+                (contract::OUT_KEYPOINTS, Some(&[1, c, y, x])) => {
+                    (c, y, x) == (contract::CELL_LOGITS, hc, wc)
+                }
+                (contract::OUT_HEATMAP, Some(&[1, 1, y, x])) => (y, x) == (hc, wc),
+                (contract::OUT_FEATS, Some(&[1, d, y, x])) => {
+                    desc_dim = d;
+                    (1..=MAX_DESC_DIM).contains(&d) && (y, x) == (hc, wc)
+                }
+                (contract::OUT_GLOBAL, Some(&[1, g])) => {
+                    global_dim = g;
+                    (1..=MAX_GLOBAL_DIM).contains(&g)
+                }
+                _ => false,
+            };
+            let is_f32 = fact.datum_type == f32::datum_type();
+            if !ok || !is_f32 {
+                let expected = match name {
+                    contract::OUT_KEYPOINTS => format!("f32 [1, 65, {hc}, {wc}]"),
+                    contract::OUT_HEATMAP => format!("f32 [1, 1, {hc}, {wc}]"),
+                    contract::OUT_FEATS => format!("f32 [1, D <= {MAX_DESC_DIM}, {hc}, {wc}]"),
+                    _ => format!("f32 [1, G <= {MAX_GLOBAL_DIM}]"),
+                };
+                return Err(LoadError::Shape {
+                    path: p,
+                    name,
+                    expected,
+                    got: format!("{:?} {}", fact.datum_type, shape_str(fact)),
+                });
+            }
+            outputs[slot] = Some(ix);
+        }
+        let plan = model.into_runnable().map_err(tract_err)?;
+        let state = SimpleState::new(&plan).map_err(tract_err)?;
+        let name = cfg
+            .name
+            .clone()
+            .or_else(|| meta(contract::META_NAME))
+            .unwrap_or_else(|| "onnx".to_string());
+        let post = PostProcess::new(w, h, desc_dim, cfg.clone())?;
+        Ok(OnnxExtractor {
+            name,
+            width: w as u32,
+            height: h as u32,
+            desc_dim,
+            global_dim,
+            state,
+            outputs,
+            gray: vec![0.0; w * h],
+            post,
+        })
+    }
+
+    /// The post-processor (e.g. to inspect the last probability map).
+    pub fn post(&self) -> &PostProcess {
+        &self.post
+    }
+}
+
+impl Extractor for OnnxExtractor {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn input_size(&self) -> (u32, u32) {
+        (self.width, self.height)
+    }
+
+    fn desc_dim(&self) -> usize {
+        self.desc_dim
+    }
+
+    fn global_dim(&self) -> usize {
+        self.global_dim
+    }
+
+    fn extract(&mut self, frame: &Frame, out: &mut Features) -> Result<(), PerceptionError> {
+        if (frame.width, frame.height) != (self.width, self.height)
+            || frame.rgb.len() != frame.pixel_count() * 3
+        {
+            return Err(PerceptionError::InputSize {
+                expected_w: self.width,
+                expected_h: self.height,
+                got_w: frame.width,
+                got_h: frame.height,
+            });
+        }
+        out.clear();
+        for (g, px) in self.gray.iter_mut().zip(frame.rgb.chunks_exact(3)) {
+            *g = (0.299 * px[0] as f32 + 0.587 * px[1] as f32 + 0.114 * px[2] as f32) / 255.0;
+        }
+        let shape = [1, 1, self.height as usize, self.width as usize];
+        let input = Tensor::from_shape(&shape, &self.gray)
+            .map_err(|_| PerceptionError::Inference("building the input tensor"))?;
+        let res = self
+            .state
+            .run(tvec![input.into()])
+            .map_err(|_| PerceptionError::Inference("tract run failed"))?;
+        let get = |slot: usize| -> Result<&[f32], PerceptionError> {
+            let ix = self.outputs[slot].ok_or(PerceptionError::BadOutput("missing output"))?;
+            res[ix]
+                .try_as_plain_ram()
+                .and_then(|v| v.as_slice::<f32>())
+                .map_err(|_| PerceptionError::BadOutput("output is not f32"))
+        };
+        let (logits, heat, feats) = (get(0)?, get(1)?, get(2)?);
+        self.post.run(logits, heat, feats, out)?;
+        if self.outputs[3].is_some() {
+            let g = get(3)?;
+            out.global.clear();
+            let _ = out.global.extend_from_slice(&g[..g.len().min(MAX_GLOBAL_DIM)]);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A synthetic 16x16 input (2x2 cells) with one strong peak per cell.
+    #[test]
+    fn post_process_finds_peaks_and_normalises() {
+        let mut pp = PostProcess::new(16, 16, 4, OnnxExtractorConfig::default()).unwrap();
+        let n = 4;
+        let mut logits = vec![0.0f32; 65 * n];
+        // Cell 0: pixel (ky 3, kx 5) strong; cell 3: pixel (ky 1, kx 2); cells 1, 2: dustbin.
+        logits[(3 * 8 + 5) * n] = 10.0;
+        logits[(8 + 2) * n + 3] = 9.0;
+        logits[64 * n + 1] = 20.0;
+        logits[64 * n + 2] = 20.0;
+        let heat = vec![1.0f32; n];
+        let mut feats = vec![0.0f32; 4 * n];
+        for cell in 0..n {
+            feats[cell * n + cell] = 2.0; // channel == cell: one-hot, unnormalised
+        }
+        let mut out = Features::boxed(16, 16, 4);
+        pp.run(&logits, &heat, &feats, &mut out).unwrap();
+        assert_eq!(out.keypoints.len(), 2, "{:?}", out.keypoints);
+        let k0 = &out.keypoints[0];
+        assert_eq!((k0.x, k0.y), (5.0, 3.0));
+        assert!(k0.score > out.keypoints[1].score);
+        assert_eq!((out.keypoints[1].x, out.keypoints[1].y), (10.0, 9.0));
+        for k in &out.keypoints {
+            let n2: f32 = k.desc[..4].iter().map(|v| v * v).sum();
+            assert!((n2 - 1.0).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn insert_top_keeps_best_sorted() {
+        let mut top: HVec<Cand, MAX_KEYPOINTS> = HVec::new();
+        for (i, s) in [0.3, 0.9, 0.1, 0.5, 0.7].into_iter().enumerate() {
+            insert_top(
+                &mut top,
+                Cand {
+                    score: s,
+                    idx: i as u32,
+                },
+                3,
+            );
+        }
+        let s: Vec<f32> = top.iter().map(|c| c.score).collect();
+        assert_eq!(s, vec![0.9, 0.7, 0.5]);
+    }
+}
