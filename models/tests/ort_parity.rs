@@ -1,0 +1,83 @@
+//! tract vs onnxruntime on the same ONNX file and input (and onnxruntime vs an independent
+//! numpy re-implementation of XFeat's forward), via scripts/ort_parity.py. Skipped with a
+//! message when python3 + onnxruntime + numpy are not installed
+//! (`pip install onnxruntime numpy`), unless KPRL_REQUIRE_ORT=1.
+
+mod common;
+
+use std::process::Command;
+
+use common::*;
+use kprl_models::synth::{self, Texture};
+use tract_onnx::prelude::*;
+
+fn have_ort() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import onnxruntime, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if !ok {
+        let msg = "SKIPPED: python3 with onnxruntime + numpy not found (pip install onnxruntime numpy)";
+        if std::env::var("KPRL_REQUIRE_ORT").as_deref() == Ok("1") {
+            panic!("{msg}");
+        }
+        eprintln!("{msg}");
+    }
+    ok
+}
+
+fn write_f32(p: &std::path::Path, v: &[f32]) {
+    let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    std::fs::write(p, b).unwrap();
+}
+
+#[test]
+fn tract_equals_onnxruntime() {
+    if !have_ort() {
+        return;
+    }
+    let Some(wheel) = wheel() else { return };
+    let sd = state_dict(&wheel);
+    let model_path = build_onnx(&sd, "xfeat_parity");
+    let (w, h) = (160usize, 120usize);
+    let tex = Texture::random(7, 500.0, 900, 22.0);
+    let frame = tex.render(w as u32, h as u32, &synth::similarity(0.0, 0.0, 0.0, 1.0, 100.0, 100.0));
+    let gray: Vec<f32> = frame
+        .rgb
+        .chunks_exact(3)
+        .map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0)
+        .collect();
+
+    let plan = tract_onnx::onnx()
+        .model_for_path(&model_path)
+        .unwrap()
+        .with_input_fact(0, f32::fact([1, 1, h, w]).into())
+        .unwrap()
+        .into_optimized()
+        .unwrap()
+        .into_runnable()
+        .unwrap();
+    let input = Tensor::from_shape(&[1, 1, h, w], &gray).unwrap();
+    let outs = plan.run(tvec![input.into()]).unwrap();
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("ort_parity");
+    std::fs::create_dir_all(&dir).unwrap();
+    write_f32(&dir.join("input.bin"), &gray);
+    let model = plan.model();
+    for (i, o) in model.output_outlets().unwrap().iter().enumerate() {
+        let name = model.outlet_label(*o).unwrap().to_string();
+        let v = outs[i].try_as_plain_ram().unwrap();
+        write_f32(&dir.join(format!("{name}.bin")), v.as_slice::<f32>().unwrap());
+    }
+    let out = Command::new("python3")
+        .arg(repo_root().join("scripts/ort_parity.py"))
+        .arg(&model_path)
+        .arg(&dir)
+        .args(["--tol", "1e-3", "--reference-wheel"])
+        .arg(&wheel)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    println!("{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "ort_parity.py failed:\n{text}");
+}

@@ -1,0 +1,106 @@
+//! Post-processing and matching allocate nothing per frame after warm-up (counting allocator).
+//! Also reports how many allocations one full `extract` makes (tract's inference allocates its
+//! intermediate tensors; that part is not ours to remove).
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use runtime::features::{match_features, DescriptorCode, Features, MatchSet, DEFAULT_RATIO};
+use runtime::onnx_extractor::{OnnxExtractorConfig, PostProcess};
+use runtime::perception::Extractor;
+
+/// Counts allocations of the current thread only (tests run in parallel threads).
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn count() {
+    let _ = ALLOCS.try_with(|n| n.set(n.get() + 1));
+}
+
+fn allocs() -> usize {
+    ALLOCS.with(|n| n.get())
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        count();
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        count();
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn lcg(s: &mut u64) -> f32 {
+    *s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    ((*s >> 40) as f32) / (1u64 << 24) as f32
+}
+
+#[test]
+fn post_processing_and_matching_do_not_allocate() {
+    let (w, h, d) = (160usize, 120usize, 64usize);
+    let n = (w / 8) * (h / 8);
+    let mut s = 1u64;
+    // Two frames of random outputs with many peaks.
+    let frames: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..2)
+        .map(|_| {
+            let logits = (0..65 * n).map(|_| 6.0 * lcg(&mut s)).collect();
+            let heat = (0..n).map(|_| lcg(&mut s)).collect();
+            let feats = (0..d * n).map(|_| lcg(&mut s) - 0.5).collect();
+            (logits, heat, feats)
+        })
+        .collect();
+    let mut pp = PostProcess::new(w, h, d, OnnxExtractorConfig::default()).unwrap();
+    let mut a = Features::boxed(w as u32, h as u32, d);
+    let mut b = Features::boxed(w as u32, h as u32, d);
+    let code = DescriptorCode::default_for(d);
+    let mut m = MatchSet::default();
+    let step = |pp: &mut PostProcess, a: &mut Features, b: &mut Features, m: &mut MatchSet| {
+        let (l, hm, f) = &frames[0];
+        pp.run(l, hm, f, a).unwrap();
+        let (l, hm, f) = &frames[1];
+        pp.run(l, hm, f, b).unwrap();
+        match_features(a, b, &code, DEFAULT_RATIO, m);
+    };
+    step(&mut pp, &mut a, &mut b, &mut m); // warm-up
+    assert_eq!(a.keypoints.len(), 48);
+    let before = allocs();
+    for _ in 0..1000 {
+        step(&mut pp, &mut a, &mut b, &mut m);
+    }
+    let allocs = allocs() - before;
+    assert_eq!(allocs, 0, "{allocs} allocations in 1000 post-process + match steps");
+}
+
+#[test]
+fn report_allocations_of_a_full_extract() {
+    let Some(wheel) = common::wheel() else { return };
+    let sd = common::state_dict(&wheel);
+    let path = common::build_onnx(&sd, "xfeat_alloc");
+    let mut ex = common::load(&path);
+    let (w, h) = ex.input_size();
+    let tex = kprl_models::synth::Texture::random(3, 500.0, 900, 22.0);
+    let frame = tex.render(w, h, &kprl_models::synth::similarity(0.0, 0.0, 0.0, 1.0, 90.0, 90.0));
+    let mut out = Features::boxed(w, h, ex.desc_dim());
+    for _ in 0..3 {
+        ex.extract(&frame, &mut out).unwrap();
+    }
+    let before = allocs();
+    for _ in 0..10 {
+        ex.extract(&frame, &mut out).unwrap();
+    }
+    let per = (allocs() - before) as f64 / 10.0;
+    println!("allocations per extract() (all inside tract's run): {per:.1}");
+}
