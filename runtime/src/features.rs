@@ -192,7 +192,7 @@ pub fn mutual_nn_matches(obs: &Features, goal: &Features, ratio: f32, out: &mut 
         }
     }
     for j in 0..ng {
-        let (b, b1, b2) = best_two((0..no).map(|i| dist[i][j]));
+        let (b, b1, b2) = best_two(dist[..no].iter().map(|row| row[j]));
         let passes = no == 1 || b1 < r2 * b2;
         if passes && best_goal_for_obs[b] as usize == j {
             let _ = out.pairs.push(MatchPair {

@@ -1,1 +1,250 @@
-fn main() {}
+//! `kprl-run`: runs the KeypointRL navigation loop on the simulator or on a robot.
+//!
+//! `main` calls `try_main`, maps the error to a documented exit code and prints it once.
+
+use anyhow::Context as _;
+use clap::{Parser, ValueEnum};
+use kprl::exit::{ExitKind, Failure, EXIT_CODES_HELP};
+use kprl::summary::{EpisodeResult, RunSummary};
+use runtime::config::{Config, OverrunPolicy};
+use runtime::control::LoopConfig;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+mod sim;
+
+/// Run the KeypointRL image-goal navigation loop: capture, extract keypoints, match against
+/// the goal image, run the policy, and command the drive base at a fixed latency.
+#[derive(Parser, Debug)]
+#[command(name = "kprl-run", version, after_help = EXIT_CODES_HELP)]
+struct Args {
+    /// `sim` for the built-in simulator, or a SocketCAN interface name (e.g. `can0`) to drive
+    /// a real robot (ODrive axes on that bus, V4L2 camera from the config).
+    #[arg(long, default_value = "sim", value_name = "sim|IFACE")]
+    backend: String,
+
+    /// Robot configuration (TOML). Without it, the built-in defaults are used
+    /// (`--print-config` shows them).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+
+    /// Goal photo (PNG or JPEG) for a robot backend. The simulator renders each episode's goal
+    /// image itself.
+    #[arg(long, value_name = "IMAGE")]
+    goal: Option<PathBuf>,
+
+    /// Number of episodes to run.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    episodes: usize,
+
+    /// Simulator: JSON episode file to run (default: episodes sampled in the embedded default
+    /// scene from --seed).
+    #[arg(long, value_name = "FILE")]
+    episode_file: Option<PathBuf>,
+
+    /// Seed for episode sampling and actuation noise in the simulator.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+
+    /// Step limit per episode (overrides control.max_steps).
+    #[arg(long, value_name = "N")]
+    max_steps: Option<i64>,
+
+    /// Latency budget L in milliseconds from capture to command (overrides control.latency_ms).
+    #[arg(long, value_name = "MS", allow_negative_numbers = true)]
+    latency_ms: Option<f64>,
+
+    /// What to do when the work overruns t0 + L (overrides control.overrun_policy).
+    #[arg(long, value_enum, value_name = "POLICY")]
+    overrun_policy: Option<OverrunArg>,
+
+    /// Simulator: end episodes on self-decided arrival (n_match >= control.arrival_min_matches)
+    /// instead of the simulator's success oracle, as a robot must.
+    #[arg(long)]
+    self_stop: bool,
+
+    /// Print the effective configuration (file + defaults + flags) as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+
+    /// Also write the run summary as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum OverrunArg {
+    /// Stop the base and end with exit code 4.
+    Stop,
+    /// Skip the late step's command and continue.
+    Skip,
+}
+
+fn main() {
+    let args = Args::parse();
+    match try_main(args) {
+        Ok(()) => {}
+        Err(f) => {
+            eprintln!("kprl-run: error: {:#}", f.error);
+            std::process::exit(f.kind.code());
+        }
+    }
+}
+
+fn try_main(args: Args) -> Result<(), Failure> {
+    let cfg = effective_config(&args).map_err(Failure::config)?;
+    if args.print_config {
+        print!("{}", cfg.to_toml());
+        return Ok(());
+    }
+    if args.episodes == 0 {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--episodes 0: nothing to run; give at least 1"
+        )));
+    }
+
+    // Ctrl-C and SIGTERM set this flag; the loop sees it at its next check (at most one
+    // motion-poll period later), stops the base and returns.
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst))
+            .context("installing the Ctrl-C handler")
+            .map_err(|e| Failure::new(ExitKind::Internal, e))?;
+    }
+    let loop_cfg = LoopConfig::from_config(&cfg);
+
+    let (summary, fault) = match args.backend.as_str() {
+        "sim" => sim::run(&args, &cfg, loop_cfg, stop)?,
+        iface => return run_robot(iface, &args, &cfg),
+    };
+    print!("{}", summary.text());
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&summary)
+            .map_err(|e| Failure::new(ExitKind::Internal, e))?;
+        std::fs::write(path, text)
+            .with_context(|| format!("writing summary to {}", path.display()))
+            .map_err(|e| Failure::new(ExitKind::Internal, e))?;
+    }
+    match fault {
+        Some(f) => Err(f),
+        None => Ok(()),
+    }
+}
+
+/// Config file (or defaults) with the command-line overrides applied, validated again.
+fn effective_config(args: &Args) -> anyhow::Result<Config> {
+    let mut cfg = match &args.config {
+        Some(path) => Config::from_file(path)?,
+        None => Config::default(),
+    };
+    if let Some(v) = args.latency_ms {
+        cfg.control.latency_ms = v;
+    }
+    if let Some(v) = args.max_steps {
+        cfg.control.max_steps = v;
+    }
+    if let Some(v) = args.overrun_policy {
+        cfg.control.overrun_policy = match v {
+            OverrunArg::Stop => OverrunPolicy::Stop,
+            OverrunArg::Skip => OverrunPolicy::Skip,
+        };
+    }
+    cfg.validate().map_err(|problems| {
+        // Name the flag when the value came from one.
+        let problems: Vec<String> = problems
+            .into_iter()
+            .map(|p| {
+                let flag = [
+                    (
+                        "control.latency_ms",
+                        args.latency_ms.is_some(),
+                        "--latency-ms",
+                    ),
+                    ("control.max_steps", args.max_steps.is_some(), "--max-steps"),
+                ]
+                .into_iter()
+                .find(|(key, set, _)| *set && p.starts_with(key));
+                match flag {
+                    Some((_, _, f)) => format!("{f}: {p}"),
+                    None => p,
+                }
+            })
+            .collect();
+        anyhow::anyhow!("invalid configuration: {}", problems.join("; "))
+    })?;
+    Ok(cfg)
+}
+
+/// A robot on a SocketCAN interface: check the interface before touching anything else.
+fn run_robot(iface: &str, args: &Args, _cfg: &Config) -> Result<(), Failure> {
+    check_can_interface(iface).map_err(Failure::hardware)?;
+    if args.goal.is_none() {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--backend {iface} needs --goal <IMAGE>: a photo taken from where the robot should end up"
+        )));
+    }
+    Err(Failure::hardware(anyhow::anyhow!(
+        "{iface}: the CAN drive base and V4L2 camera drivers are not part of this build yet \
+         (see the drivers issue); use --backend sim"
+    )))
+}
+
+/// Fails with instructions when `iface` is not a network interface on this machine.
+fn check_can_interface(iface: &str) -> anyhow::Result<()> {
+    if iface.is_empty() || iface.len() > 15 || iface.contains(['/', ' ', '.']) {
+        anyhow::bail!(
+            "--backend {iface:?} is neither `sim` nor a valid network interface name (at most 15 \
+             characters, no '/' or spaces), e.g. `can0`"
+        );
+    }
+    let sys = std::path::Path::new("/sys/class/net").join(iface);
+    if !sys.exists() {
+        anyhow::bail!(
+            "CAN interface {iface} not found ({} does not exist). Bring it up first, e.g.\n  \
+             sudo ip link set {iface} type can bitrate 500000 restart-ms 100\n  \
+             sudo ip link set {iface} txqueuelen 1000 up\n\
+             (deploy/can-up.sh does this), or run without hardware: --backend sim",
+            sys.display()
+        );
+    }
+    Ok(())
+}
+
+/// Episode result for a faulted episode.
+fn faulted(index: usize, e: &runtime::control::LoopError) -> EpisodeResult {
+    EpisodeResult {
+        index,
+        fault: Some(e.to_string()),
+        ..Default::default()
+    }
+}
+
+fn overrun_name(p: OverrunPolicy) -> &'static str {
+    match p {
+        OverrunPolicy::Stop => "stop",
+        OverrunPolicy::Skip => "skip",
+    }
+}
+
+fn summary_for(
+    backend: &str,
+    world: &str,
+    extractor: &str,
+    policy: &str,
+    cfg: &Config,
+    episodes: Vec<EpisodeResult>,
+    stats: &runtime::stats::LoopStats,
+) -> RunSummary {
+    RunSummary::new(
+        backend,
+        world,
+        extractor,
+        policy,
+        cfg.control.latency_ms,
+        overrun_name(cfg.control.overrun_policy),
+        episodes,
+        stats,
+    )
+}

@@ -1,0 +1,150 @@
+//! `--backend sim`: the simulated robot driven through the same control loop as a real one.
+
+use crate::{faulted, summary_for, Args};
+use anyhow::Context as _;
+use kprl::exit::Failure;
+use kprl::summary::{EpisodeResult, RunSummary};
+use kprl::wiring;
+use runtime::clock::MonotonicClock;
+use runtime::config::Config;
+use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, MatchCountArrival, StepRecord};
+use runtime::msg::Frame;
+use sim_backend::episode::sample_episodes_in_scene;
+use sim_backend::scene::DEFAULT_SCENE_SEED;
+use sim_backend::{Episode, EpisodeSet, Scene, SimBackend, SimConfig};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+/// Arrival judged by the simulator's ground truth (evaluation only: a robot has no oracle).
+struct SimOracle<'a>(&'a SimBackend);
+
+impl ArrivalCheck for SimOracle<'_> {
+    fn arrived(&mut self, _: &StepRecord) -> bool {
+        self.0.is_success()
+    }
+}
+
+fn episodes(args: &Args) -> anyhow::Result<(Vec<Episode>, String)> {
+    match &args.episode_file {
+        Some(path) => {
+            let set = EpisodeSet::load(path)?;
+            if set.episodes.is_empty() {
+                anyhow::bail!("{}: the episode file has no episodes", path.display());
+            }
+            let eps: Vec<Episode> = set.episodes.into_iter().take(args.episodes).collect();
+            Ok((eps, format!("episodes from {}", path.display())))
+        }
+        None => {
+            let scene = Scene::default_scene();
+            let eps = sample_episodes_in_scene(&scene, args.episodes, args.seed, 0)
+                .context("sampling episodes in the embedded default scene")?;
+            Ok((
+                eps,
+                format!(
+                    "embedded default scene {DEFAULT_SCENE_SEED}, seed {}",
+                    args.seed
+                ),
+            ))
+        }
+    }
+}
+
+fn scene_for(seed: u64) -> Scene {
+    if seed == DEFAULT_SCENE_SEED {
+        Scene::default_scene()
+    } else {
+        Scene::generate(seed)
+    }
+}
+
+pub fn run(
+    args: &Args,
+    cfg: &Config,
+    loop_cfg: LoopConfig,
+    stop: Arc<AtomicBool>,
+) -> Result<(RunSummary, Option<Failure>), Failure> {
+    if args.goal.is_some() {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--goal is for robot backends; the simulator renders each episode's goal image \
+             (choose episodes with --episode-file or --seed)"
+        )));
+    }
+    let extractor = wiring::build_extractor(cfg).map_err(Failure::config)?;
+    let policy = wiring::build_policy(cfg).map_err(Failure::config)?;
+    let (ext_name, pol_name) = (extractor.name().to_string(), policy.name().to_string());
+    let (width, height) = extractor.input_size();
+    let (eps, world) = episodes(args).map_err(Failure::config)?;
+
+    // Real time: the per-stage latencies are what this machine spends. Motions complete at
+    // once (motion_duration 0), so a sim run is as fast as perception and policy allow.
+    let clock = MonotonicClock::new();
+    let sim_cfg = SimConfig {
+        width,
+        height,
+        noise: true,
+        seed: args.seed,
+        ..SimConfig::default()
+    };
+    let mut sim = SimBackend::with_clock(
+        scene_for(eps[0].scene_seed),
+        sim_cfg.clone(),
+        Arc::new(clock.clone()),
+    );
+    let mut lp = ControlLoop::new(
+        sim.camera(),
+        sim.base(),
+        clock.clone(),
+        extractor,
+        policy,
+        loop_cfg,
+        stop,
+    )
+    .context("building the control loop")
+    .map_err(Failure::config)?;
+    let mut goal = Frame::new(width, height);
+    let mut results = Vec::new();
+    let mut fault = None;
+    for (index, ep) in eps.iter().enumerate() {
+        if ep.scene_seed != sim.scene().seed {
+            sim = SimBackend::with_clock(
+                scene_for(ep.scene_seed),
+                sim_cfg.clone(),
+                Arc::new(clock.clone()),
+            );
+            lp.camera = sim.camera();
+            lp.base = sim.base();
+        }
+        sim.set_episode(ep).map_err(Failure::config)?;
+        sim.render_goal(&mut goal).map_err(Failure::config)?;
+        let result = if args.self_stop {
+            let mut arrival = MatchCountArrival {
+                min_matches: cfg.control.arrival_min_matches as usize,
+            };
+            lp.run_episode(&goal, &mut arrival)
+        } else {
+            lp.run_episode(&goal, &mut SimOracle(&sim))
+        };
+        match result {
+            Ok(report) => {
+                let outcome = sim.outcome().map_err(Failure::config)?;
+                results.push(EpisodeResult {
+                    index,
+                    steps: report.steps,
+                    arrived: report.arrived,
+                    success: Some(outcome.success),
+                    spl: Some(outcome.spl()),
+                    path_length_m: report.path_length_m,
+                    collisions: report.collisions,
+                    fault: None,
+                });
+            }
+            Err(e) => {
+                results.push(faulted(index, &e));
+                fault = Some(Failure::from(e));
+                break;
+            }
+        }
+    }
+    let summary = summary_for("sim", &world, &ext_name, &pol_name, cfg, results, &lp.stats);
+    Ok((summary, fault))
+}

@@ -1,0 +1,6 @@
+//! Wiring shared by the kprl binaries: exit codes, building the extractor and policy named
+//! in the config, and the run summary. Binaries stay thin; libraries stay free of CLI code.
+
+pub mod exit;
+pub mod summary;
+pub mod wiring;

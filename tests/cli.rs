@@ -1,0 +1,126 @@
+//! The `kprl-run` command line: flags, config errors, missing hardware, exit codes.
+
+use std::process::{Command, Output};
+
+fn kprl_run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+        .args(args)
+        .output()
+        .expect("spawn kprl-run")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn write_config(name: &str, text: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("kprl-cli-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[test]
+fn help_documents_every_flag_and_the_exit_codes() {
+    let o = kprl_run(&["--help"]);
+    assert!(o.status.success());
+    let h = stdout(&o);
+    for flag in [
+        "--backend",
+        "--config",
+        "--goal",
+        "--episodes",
+        "--seed",
+        "--max-steps",
+        "--latency-ms",
+        "--overrun-policy",
+        "--print-config",
+    ] {
+        assert!(h.contains(flag), "--help lacks {flag}:\n{h}");
+    }
+    assert!(h.contains("Exit codes") && h.contains("130"), "{h}");
+}
+
+#[test]
+fn unknown_config_key_is_rejected_by_name_with_exit_2() {
+    let p = write_config("unknown.toml", "[control]\nlatency_msec = 5\n");
+    let o = kprl_run(&["--config", p.to_str().unwrap(), "--print-config"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("latency_msec"), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"));
+}
+
+#[test]
+fn negative_latency_is_rejected_by_name_from_file_and_flag() {
+    let p = write_config("neg.toml", "[control]\nlatency_ms = -5\n");
+    let o = kprl_run(&["--config", p.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("control.latency_ms = -5 is out of range"),
+        "{}",
+        stderr(&o)
+    );
+    let o = kprl_run(&["--latency-ms", "-5"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(
+        e.contains("--latency-ms") && e.contains("control.latency_ms = -5"),
+        "{e}"
+    );
+}
+
+#[test]
+fn missing_config_file_is_a_config_error() {
+    let o = kprl_run(&["--config", "/nonexistent/robot.toml"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("/nonexistent/robot.toml"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn print_config_shows_overrides_and_round_trips() {
+    let o = kprl_run(&[
+        "--print-config",
+        "--latency-ms",
+        "33",
+        "--overrun-policy",
+        "stop",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("latency_ms = 33.0"), "{text}");
+    assert!(text.contains("overrun_policy = \"stop\""), "{text}");
+    // What it prints is itself a valid config file.
+    let p = write_config("printed.toml", &text);
+    let o2 = kprl_run(&["--config", p.to_str().unwrap(), "--print-config"]);
+    assert!(o2.status.success(), "{}", stderr(&o2));
+    assert_eq!(stdout(&o2), text);
+}
+
+#[test]
+fn missing_can_interface_names_it_and_says_how_to_bring_it_up() {
+    let o = kprl_run(&["--backend", "can7"]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("can7") && e.contains("ip link set can7"), "{e}");
+    assert!(!e.contains("panicked"), "{e}");
+}
+
+#[test]
+fn invalid_interface_name_is_rejected() {
+    let o = kprl_run(&["--backend", "../etc"]);
+    assert_eq!(o.status.code(), Some(3));
+    assert!(
+        stderr(&o).contains("valid network interface name"),
+        "{}",
+        stderr(&o)
+    );
+}

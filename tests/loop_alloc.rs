@@ -1,0 +1,107 @@
+//! After warm-up, a control step allocates nothing in code we own: camera (simulator
+//! render), extractor and matching, policy, command and motion wait, stats.
+//!
+//! A counting global allocator counts allocations made on this test's thread while armed.
+
+use core::time::Duration;
+use runtime::clock::SimClock;
+use runtime::control::{ControlLoop, LoopConfig, NeverArrive};
+use runtime::msg::Frame;
+use runtime::placeholder::{PatchExtractor, ServoPolicy};
+use sim_backend::episode::sample_episodes_in_scene;
+use sim_backend::{Scene, SimBackend, SimConfig};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+struct Counting;
+
+thread_local! {
+    static ARMED: Cell<bool> = const { Cell::new(false) };
+    static COUNT: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let _ = ARMED.try_with(|a| {
+            if a.get() {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+        });
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        let _ = ARMED.try_with(|a| {
+            if a.get() {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+        });
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn count_allocs(f: impl FnOnce()) -> u64 {
+    COUNT.with(|c| c.set(0));
+    ARMED.with(|a| a.set(true));
+    f();
+    ARMED.with(|a| a.set(false));
+    COUNT.with(|c| c.get())
+}
+
+#[test]
+fn control_steps_do_not_allocate_after_warm_up() {
+    let (w, h) = (160, 120);
+    let scene = Scene::default_scene();
+    let ep = sample_episodes_in_scene(&scene, 1, 3, 0).unwrap().remove(0);
+    let sim = SimBackend::new(
+        scene,
+        SimConfig {
+            width: w,
+            height: h,
+            noise: true,
+            seed: 5,
+            motion_duration: Duration::from_millis(20),
+        },
+    );
+    sim.set_episode(&ep).unwrap();
+    let clock: SimClock = sim.sim_clock().unwrap();
+    let mut goal = Frame::new(w, h);
+    sim.render_goal(&mut goal).unwrap();
+    let mut lp = ControlLoop::new(
+        sim.camera(),
+        sim.base(),
+        clock,
+        PatchExtractor::new(w, h),
+        ServoPolicy::default(),
+        LoopConfig::default(),
+        Arc::new(AtomicBool::new(false)),
+    )
+    .unwrap();
+    lp.begin_episode(&goal).unwrap();
+    let mut arrival = NeverArrive;
+    for step in 0..20 {
+        lp.step(step, &mut arrival).unwrap();
+    }
+    let mut moved = 0;
+    let n = count_allocs(|| {
+        for step in 20..1020 {
+            let (outcome, _) = lp.step(step, &mut arrival).unwrap();
+            moved += (outcome == runtime::control::StepOutcome::Moved) as u32;
+        }
+    });
+    assert_eq!(moved, 1000, "every step must have moved the base");
+    assert_eq!(
+        n, 0,
+        "{n} heap allocations in 1000 control steps after warm-up"
+    );
+    // The counter works: an allocation while armed is seen.
+    let seen = count_allocs(|| drop(std::hint::black_box(vec![1u8; 16])));
+    assert_eq!(seen, 1);
+}
