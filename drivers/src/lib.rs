@@ -1,1 +1,20 @@
-//! kprl hardware drivers. See the crate README.
+//! kprl hardware drivers.
+//!
+//! - [`can`]: the [`can::CanBus`] seam, [`can::CanFrame`], errors, error-frame decoding.
+//! - [`inproc`]: an in-process bus that behaves like a real one (queues, wire time, bus-off).
+//! - `socketcan_bus` (Linux): SocketCAN transport.
+//! - [`odrive`]: ODrive CAN Simple codec (pure), the CAN drive base, simulated ODrive nodes.
+//! - [`watchdog`]: the host command watchdog.
+//!
+//! Dependencies point one way: this crate implements `runtime::hal` traits and never names
+//! the simulator crate.
+
+pub mod can;
+pub mod inproc;
+pub mod odrive;
+#[cfg(target_os = "linux")]
+pub mod socketcan_bus;
+pub mod watchdog;
+
+pub use can::{BusState, BusStats, CanBus, CanError, CanFrame};
+pub use inproc::{InProcBus, InProcConfig, InProcPort};

@@ -1,0 +1,772 @@
+//! A differential-drive base on two ODrive axes over CAN Simple: [`OdriveBase`].
+//!
+//! Lifecycle: [`OdriveBase::new`] validates the config (no I/O); [`OdriveBase::start`] sends
+//! Clear_Errors, Set_Axis_State(CLOSED_LOOP) and Set_Controller_Mode(VELOCITY, VEL_RAMP) to
+//! both axes; the base becomes ready once both heartbeats report closed loop and encoder
+//! estimates have arrived ([`OdriveBase::service`] or `poll_motion` process the bus).
+//! [`OdriveBase::shutdown`] stops and puts both axes in IDLE; dropping the base does the same
+//! on a best-effort basis (a drop guard for panics).
+//!
+//! A discrete action becomes a wheel-arc target (forward 0.25 m on both wheels; a 10° turn is
+//! ±(b/2)·θ). `poll_motion(now)` streams Set_Input_Vel at `command_period`, with a speed that
+//! decelerates into the target (`v = min(v_max, sqrt(2·a·remaining))`), and closes on the
+//! drives' cyclic encoder estimates.
+//!
+//! Safety layers handled here, each tested:
+//! - **fault → stop first**: on any fault (axis error bits, lost heartbeat, stale encoders,
+//!   bus-off) the base drops its own unsent frames and sends zero velocity to both axes before
+//!   anything else; if that cannot be sent (bus-off, queue full), the stop stays pending and
+//!   is the first thing sent when the bus takes frames again;
+//! - **host command watchdog** ([`CommandWatchdog`]): if `poll_motion` is not called for
+//!   `command_timeout` during a motion, the next call stops instead of resuming the motion;
+//! - the **drive-side watchdog** lives in the ODrive (configure `enable_watchdog` and
+//!   `watchdog_timeout` on the drive; CAN Simple cannot set it): it stops the wheels when the
+//!   loop stalls entirely. Only the control loop talks to the nodes through this type, so a
+//!   stalled loop really does go silent.
+//!
+//! No allocation and no strings on the hot path (`execute`, `poll_motion`, `stop`): errors are
+//! `HalError` values with static text.
+
+use super::protocol::{
+    axis_state, control_mode, input_mode, Codec, Heartbeat, Msg, NodeId, ProtocolVersion,
+};
+use super::DriveGeometry;
+use crate::can::{BusState, CanBus, CanError};
+use crate::watchdog::{CommandWatchdog, WatchdogState};
+use core::time::Duration;
+use runtime::hal::{DriveBase, HalError};
+use runtime::msg::{Action, BaseStatus, Instant, MotionReport};
+
+/// Configuration of an [`OdriveBase`].
+///
+/// # Config
+/// - `left_node`, `right_node`: CAN Simple node ids (0..=63), must differ.
+/// - `geometry`: wheel radius, track width, which side is mounted mirrored.
+/// - `max_wheel_speed_mps`: cap on each wheel's commanded ground speed.
+/// - `decel_mps2`: deceleration of the host profile into the target.
+/// - `min_wheel_speed_mps`: floor while outside the tolerance, so the end is not a crawl.
+/// - `arrive_tolerance_m`: a wheel within this of its target arc is done.
+/// - `settle_speed_mps`: a motion finishes once both wheels are slower than this.
+/// - `protocol`: firmware generation (v0.6 default).
+/// - `command_period`: Set_Input_Vel streaming period (also the idle keep-alive period).
+/// - `heartbeat_timeout`: no heartbeat from an axis for this long is a fault.
+/// - `encoder_timeout`: during a motion, encoder estimates older than this are a fault.
+/// - `command_timeout`: host command watchdog (no `poll_motion` for this long mid-motion).
+/// - `startup_timeout`: both axes must reach closed loop within this after `start`.
+/// - `motion_timeout`: what `DriveBase::motion_timeout` reports to the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OdriveConfig {
+    pub left_node: u8,
+    pub right_node: u8,
+    pub geometry: DriveGeometry,
+    pub max_wheel_speed_mps: f64,
+    pub decel_mps2: f64,
+    pub min_wheel_speed_mps: f64,
+    pub arrive_tolerance_m: f64,
+    pub settle_speed_mps: f64,
+    pub protocol: ProtocolVersion,
+    pub command_period: Duration,
+    pub heartbeat_timeout: Duration,
+    pub encoder_timeout: Duration,
+    pub command_timeout: Duration,
+    pub startup_timeout: Duration,
+    pub motion_timeout: Duration,
+}
+
+impl Default for OdriveConfig {
+    fn default() -> Self {
+        OdriveConfig {
+            left_node: 0,
+            right_node: 1,
+            geometry: DriveGeometry::default(),
+            max_wheel_speed_mps: 0.3,
+            decel_mps2: 0.5,
+            min_wheel_speed_mps: 0.02,
+            arrive_tolerance_m: 0.001,
+            settle_speed_mps: 0.05,
+            protocol: ProtocolVersion::V0_6,
+            command_period: Duration::from_millis(10),
+            // Three ODrive default heartbeat periods (100 ms) plus slack.
+            heartbeat_timeout: Duration::from_millis(350),
+            encoder_timeout: Duration::from_millis(100),
+            // As ros2_control's diff_drive and LeRobot's mobile base.
+            command_timeout: Duration::from_millis(500),
+            startup_timeout: Duration::from_secs(1),
+            motion_timeout: Duration::from_secs(5),
+        }
+    }
+}
+
+/// A config value that cannot work. Set-up only.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    #[error("odrive config: {field} = {value} is out of range ({why})")]
+    OutOfRange {
+        field: &'static str,
+        value: f64,
+        why: &'static str,
+    },
+    #[error(
+        "odrive config: left_node and right_node are both {0}; each axis needs its own node id"
+    )]
+    SameNode(u8),
+}
+
+impl OdriveConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let pos = |field: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::OutOfRange {
+                    field,
+                    value: v,
+                    why: "must be finite and > 0",
+                })
+            }
+        };
+        for (field, n) in [
+            ("left_node", self.left_node),
+            ("right_node", self.right_node),
+        ] {
+            if NodeId::new(n).is_none() {
+                return Err(ConfigError::OutOfRange {
+                    field,
+                    value: n as f64,
+                    why: "CAN Simple node ids are 0..=63",
+                });
+            }
+        }
+        if self.left_node == self.right_node {
+            return Err(ConfigError::SameNode(self.left_node));
+        }
+        pos("geometry.wheel_radius_m", self.geometry.wheel_radius_m)?;
+        pos("geometry.track_width_m", self.geometry.track_width_m)?;
+        pos("max_wheel_speed_mps", self.max_wheel_speed_mps)?;
+        pos("decel_mps2", self.decel_mps2)?;
+        pos("arrive_tolerance_m", self.arrive_tolerance_m)?;
+        pos("settle_speed_mps", self.settle_speed_mps)?;
+        if !(self.min_wheel_speed_mps.is_finite()
+            && self.min_wheel_speed_mps >= 0.0
+            && self.min_wheel_speed_mps <= self.max_wheel_speed_mps)
+        {
+            return Err(ConfigError::OutOfRange {
+                field: "min_wheel_speed_mps",
+                value: self.min_wheel_speed_mps,
+                why: "must be in 0..=max_wheel_speed_mps",
+            });
+        }
+        for (field, d) in [
+            ("command_period", self.command_period),
+            ("heartbeat_timeout", self.heartbeat_timeout),
+            ("encoder_timeout", self.encoder_timeout),
+            ("command_timeout", self.command_timeout),
+            ("startup_timeout", self.startup_timeout),
+            ("motion_timeout", self.motion_timeout),
+        ] {
+            if d.is_zero() {
+                return Err(ConfigError::OutOfRange {
+                    field,
+                    value: 0.0,
+                    why: "must be > 0",
+                });
+            }
+        }
+        if self.command_timeout <= self.command_period {
+            return Err(ConfigError::OutOfRange {
+                field: "command_timeout",
+                value: self.command_timeout.as_secs_f64(),
+                why: "must be longer than command_period",
+            });
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Axis {
+    node: NodeId,
+    /// Static names for HalError: these are what an operator reads in the fault message.
+    name: &'static str,
+    hb_name: &'static str,
+    enc_name: &'static str,
+    last_hb: Option<Instant>,
+    hb: Heartbeat,
+    last_enc: Option<Instant>,
+    pos_rev: f64,
+    vel_rev_s: f64,
+}
+
+impl Axis {
+    fn new(node: NodeId, left: bool) -> Self {
+        Axis {
+            node,
+            name: if left { "left axis" } else { "right axis" },
+            hb_name: if left {
+                "left axis heartbeat"
+            } else {
+                "right axis heartbeat"
+            },
+            enc_name: if left {
+                "left axis encoder estimates"
+            } else {
+                "right axis encoder estimates"
+            },
+            last_hb: None,
+            hb: Heartbeat::default(),
+            last_enc: None,
+            pos_rev: 0.0,
+            vel_rev_s: 0.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// `start` not called, or after `shutdown`.
+    Off,
+    Starting {
+        since: Instant,
+    },
+    Ready,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Motion {
+    start_m: (f64, f64),
+    target_m: (f64, f64),
+    /// The first poll after `execute` arms the host watchdog (execute has no clock).
+    armed: bool,
+}
+
+/// Counters for diagnostics.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BaseCounters {
+    pub setpoints_sent: u64,
+    pub stops_sent: u64,
+    pub decode_errors: u64,
+    pub faults: u64,
+    pub watchdog_expirations: u64,
+    pub would_block: u64,
+}
+
+/// The CAN drive base. See the module docs.
+pub struct OdriveBase<B: CanBus> {
+    bus: B,
+    cfg: OdriveConfig,
+    codec: Codec,
+    left: Axis,
+    right: Axis,
+    phase: Phase,
+    motion: Option<Motion>,
+    next_send: Instant,
+    now: Instant,
+    fault: Option<HalError>,
+    stop_pending: bool,
+    watchdog: CommandWatchdog,
+    counters: BaseCounters,
+}
+
+/// Frames drained per call at most, so a flooded bus cannot stall the loop.
+const MAX_RX_PER_POLL: usize = 256;
+
+impl<B: CanBus> OdriveBase<B> {
+    /// Validates `cfg` and wraps `bus`. Sends nothing: call [`OdriveBase::start`].
+    pub fn new(bus: B, cfg: OdriveConfig) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        let l = NodeId::new(cfg.left_node).expect("validated");
+        let r = NodeId::new(cfg.right_node).expect("validated");
+        Ok(OdriveBase {
+            bus,
+            codec: Codec::new(cfg.protocol),
+            left: Axis::new(l, true),
+            right: Axis::new(r, false),
+            phase: Phase::Off,
+            motion: None,
+            next_send: Instant::ZERO,
+            now: Instant::ZERO,
+            fault: None,
+            stop_pending: false,
+            watchdog: CommandWatchdog::new(cfg.command_timeout),
+            counters: BaseCounters::default(),
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &OdriveConfig {
+        &self.cfg
+    }
+    pub fn bus(&self) -> &B {
+        &self.bus
+    }
+    pub fn bus_mut(&mut self) -> &mut B {
+        &mut self.bus
+    }
+    pub fn counters(&self) -> BaseCounters {
+        self.counters
+    }
+    /// Both axes in closed loop with encoder estimates, and no fault latched.
+    pub fn is_ready(&self) -> bool {
+        self.phase == Phase::Ready && self.fault.is_none()
+    }
+    /// The latched fault, if any (cleared by [`OdriveBase::recover`]).
+    pub fn fault(&self) -> Option<HalError> {
+        self.fault
+    }
+    /// Latest encoder positions (left, right) in turns.
+    pub fn encoder_turns(&self) -> (f64, f64) {
+        (self.left.pos_rev, self.right.pos_rev)
+    }
+    /// Latest heartbeats (left, right).
+    pub fn heartbeats(&self) -> (Heartbeat, Heartbeat) {
+        (self.left.hb, self.right.hb)
+    }
+
+    fn send(&mut self, node: NodeId, msg: Msg) -> Result<(), CanError> {
+        let f = self.codec.encode(node, &msg);
+        let r = self.bus.try_send(&f);
+        if r == Err(CanError::WouldBlock) {
+            self.counters.would_block += 1;
+        }
+        r
+    }
+
+    fn send_both(&mut self, f: impl Fn(&Self) -> (Msg, Msg)) -> Result<(), CanError> {
+        let (ml, mr) = f(self);
+        let (l, r) = (self.left.node, self.right.node);
+        self.send(l, ml)?;
+        self.send(r, mr)
+    }
+
+    /// Sends the start-up sequence to both axes. Ready once both report closed loop.
+    pub fn start(&mut self, now: Instant) -> Result<(), HalError> {
+        self.now = now;
+        self.flush_pending_stop()?;
+        for node in [self.left.node, self.right.node] {
+            self.send(node, Msg::ClearErrors { identify: false })?;
+            self.send(
+                node,
+                Msg::SetAxisState {
+                    state: axis_state::CLOSED_LOOP_CONTROL as u32,
+                },
+            )?;
+            self.send(
+                node,
+                Msg::SetControllerMode {
+                    control_mode: control_mode::VELOCITY,
+                    input_mode: input_mode::VEL_RAMP,
+                },
+            )?;
+        }
+        // Old heartbeats (e.g. with a cleared error) must not count towards readiness.
+        self.left.last_hb = None;
+        self.right.last_hb = None;
+        self.phase = Phase::Starting { since: now };
+        self.next_send = now + self.cfg.command_period;
+        Ok(())
+    }
+
+    /// Clears a latched fault and runs the start-up sequence again (the axes re-arm once
+    /// the cause is gone). Refused while the bus is bus-off.
+    pub fn recover(&mut self, now: Instant) -> Result<(), HalError> {
+        if self.bus.state() == BusState::BusOff {
+            return Err(CanError::BusOff.into());
+        }
+        self.fault = None;
+        self.motion = None;
+        self.watchdog.disarm();
+        self.start(now)
+    }
+
+    /// Stops and puts both axes in IDLE.
+    pub fn shutdown(&mut self) -> Result<(), HalError> {
+        let stop = self.stop();
+        let idle = self.send_both(|_| {
+            let m = Msg::SetAxisState {
+                state: axis_state::IDLE as u32,
+            };
+            (m, m)
+        });
+        self.phase = Phase::Off;
+        stop?;
+        idle.map_err(HalError::from)
+    }
+
+    /// Sends zero velocity to both axes, after dropping our own unsent frames so nothing
+    /// stale goes out after it. Leaves `stop_pending` set if it could not be sent.
+    fn send_stop(&mut self) -> Result<(), CanError> {
+        self.stop_pending = true;
+        self.bus.discard_pending_tx();
+        let zero = Msg::SetInputVel {
+            vel_rev_s: 0.0,
+            torque_ff_nm: 0.0,
+        };
+        self.send_both(|_| (zero, zero))?;
+        self.stop_pending = false;
+        self.counters.stops_sent += 1;
+        Ok(())
+    }
+
+    fn flush_pending_stop(&mut self) -> Result<(), HalError> {
+        if self.stop_pending {
+            self.send_stop()?;
+        }
+        Ok(())
+    }
+
+    /// Latches `err`, cancels the motion and sends the stop (or leaves it pending).
+    fn fault_now(&mut self, err: HalError) -> HalError {
+        if self.fault.is_none() {
+            self.fault = Some(err);
+            self.counters.faults += 1;
+        }
+        self.motion = None;
+        self.watchdog.disarm();
+        let _ = self.send_stop();
+        self.fault.unwrap_or(err)
+    }
+
+    fn handle_frame(&mut self, f: &crate::can::CanFrame) {
+        let (node, msg) = match self.codec.decode(f) {
+            Ok(x) => x,
+            Err(_) => {
+                // Other devices' traffic on the bus is normal; only count it.
+                self.counters.decode_errors += 1;
+                return;
+            }
+        };
+        let now = self.now;
+        let axis = if node == self.left.node {
+            &mut self.left
+        } else if node == self.right.node {
+            &mut self.right
+        } else {
+            return;
+        };
+        match msg {
+            Msg::Heartbeat(h) => {
+                axis.hb = h;
+                axis.last_hb = Some(now);
+            }
+            Msg::EncoderEstimates { pos_rev, vel_rev_s } => {
+                if pos_rev.is_finite() && vel_rev_s.is_finite() {
+                    axis.pos_rev = pos_rev as f64;
+                    axis.vel_rev_s = vel_rev_s as f64;
+                    axis.last_enc = Some(now);
+                } else {
+                    self.counters.decode_errors += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// Processes received frames and checks health at `now`: heartbeats, axis errors, bus
+    /// state, start-up progress. Sends the pending stop first if one is owed, and a
+    /// zero-velocity keep-alive when ready and idle. Returns the latched fault, if any.
+    pub fn service(&mut self, now: Instant) -> Result<(), HalError> {
+        self.now = self.now.max(now);
+        if let Some(f) = self.fault {
+            // Still drain the bus so heartbeats stay current for `status`, and keep trying
+            // to deliver an owed stop.
+            let _ = self.drain();
+            if self.stop_pending && self.bus.state() != BusState::BusOff {
+                let _ = self.send_stop();
+            }
+            return Err(f);
+        }
+        if let Err(e) = self.flush_pending_stop() {
+            return Err(self.fault_now(e));
+        }
+        if let Err(e) = self.drain() {
+            return Err(self.fault_now(e.into()));
+        }
+        if self.bus.state() == BusState::BusOff {
+            return Err(self.fault_now(CanError::BusOff.into()));
+        }
+        self.check_health()
+    }
+
+    fn drain(&mut self) -> Result<(), CanError> {
+        for _ in 0..MAX_RX_PER_POLL {
+            match self.bus.recv_timeout(Duration::ZERO)? {
+                Some(f) => self.handle_frame(&f),
+                None => break,
+            }
+        }
+        Ok(())
+    }
+
+    fn check_health(&mut self) -> Result<(), HalError> {
+        let now = self.now;
+        match self.phase {
+            Phase::Off => Ok(()),
+            Phase::Starting { since } => {
+                let closed = |a: &Axis| {
+                    a.last_hb.is_some()
+                        && a.hb.axis_state == axis_state::CLOSED_LOOP_CONTROL
+                        && a.hb.axis_error == 0
+                        && a.last_enc.is_some()
+                };
+                if closed(&self.left) && closed(&self.right) {
+                    self.phase = Phase::Ready;
+                    Ok(())
+                } else if now.saturating_since(since) > self.cfg.startup_timeout {
+                    let bits = self.left.hb.axis_error | self.right.hb.axis_error;
+                    Err(self.fault_now(if bits != 0 {
+                        HalError::DriveFault {
+                            what: "ODrive start-up (axis error)",
+                            bits,
+                        }
+                    } else {
+                        HalError::Timeout {
+                            what: "ODrive start-up (axes not in closed loop)",
+                        }
+                    }))
+                } else {
+                    Ok(())
+                }
+            }
+            Phase::Ready => {
+                for a in [self.left, self.right] {
+                    let age = a.last_hb.map(|t| now.saturating_since(t));
+                    if age.is_none_or(|d| d > self.cfg.heartbeat_timeout) {
+                        return Err(self.fault_now(HalError::Timeout { what: a.hb_name }));
+                    }
+                    if a.hb.axis_error != 0 {
+                        return Err(self.fault_now(HalError::DriveFault {
+                            what: a.name,
+                            bits: a.hb.axis_error,
+                        }));
+                    }
+                    if a.hb.axis_state != axis_state::CLOSED_LOOP_CONTROL {
+                        return Err(self.fault_now(HalError::DriveFault {
+                            what: "axis left closed-loop control",
+                            bits: 0,
+                        }));
+                    }
+                    if self.motion.is_some() {
+                        let enc_age = a.last_enc.map(|t| now.saturating_since(t));
+                        if enc_age.is_none_or(|d| d > self.cfg.encoder_timeout) {
+                            return Err(self.fault_now(HalError::Timeout { what: a.enc_name }));
+                        }
+                    }
+                }
+                if self.motion.is_none() && now >= self.next_send {
+                    // Keep-alive: zero velocity while idle keeps the drive watchdog fed only
+                    // as long as the loop itself keeps calling us.
+                    self.next_send = now + self.cfg.command_period;
+                    let zero = Msg::SetInputVel {
+                        vel_rev_s: 0.0,
+                        torque_ff_nm: 0.0,
+                    };
+                    self.send_both(|_| (zero, zero))?;
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn travel_m(&self) -> (f64, f64) {
+        let g = &self.cfg.geometry;
+        (
+            g.turns_to_left_m(self.left.pos_rev),
+            g.turns_to_right_m(self.right.pos_rev),
+        )
+    }
+
+    fn wheel_speed(&self, remaining: f64) -> f64 {
+        if remaining.abs() <= self.cfg.arrive_tolerance_m {
+            return 0.0;
+        }
+        let v = (2.0 * self.cfg.decel_mps2 * remaining.abs())
+            .sqrt()
+            .clamp(self.cfg.min_wheel_speed_mps, self.cfg.max_wheel_speed_mps);
+        v.copysign(remaining)
+    }
+
+    fn send_setpoints(&mut self, vl: f64, vr: f64) -> Result<(), HalError> {
+        let g = self.cfg.geometry;
+        let tl = g.left_mps_to_turns(vl) as f32;
+        let tr = g.right_mps_to_turns(vr) as f32;
+        self.send_both(|_| {
+            (
+                Msg::SetInputVel {
+                    vel_rev_s: tl,
+                    torque_ff_nm: 0.0,
+                },
+                Msg::SetInputVel {
+                    vel_rev_s: tr,
+                    torque_ff_nm: 0.0,
+                },
+            )
+        })?;
+        self.counters.setpoints_sent += 1;
+        Ok(())
+    }
+
+    /// Streams the current motion's setpoints (a new pair is due every command period).
+    fn stream(&mut self, force: bool) -> Result<Option<MotionReport>, HalError> {
+        let Some(m) = self.motion else {
+            return Ok(None);
+        };
+        let (l, r) = self.travel_m();
+        let rem = (m.target_m.0 - l, m.target_m.1 - r);
+        let g = self.cfg.geometry;
+        let speeds = (
+            g.turns_to_left_m(self.left.vel_rev_s).abs(),
+            g.turns_to_right_m(self.right.vel_rev_s).abs(),
+        );
+        let tol = self.cfg.arrive_tolerance_m;
+        if rem.0.abs() <= tol && rem.1.abs() <= tol {
+            if force || self.now >= self.next_send {
+                self.next_send = self.now + self.cfg.command_period;
+                self.send_setpoints(0.0, 0.0)?;
+            }
+            if speeds.0 < self.cfg.settle_speed_mps && speeds.1 < self.cfg.settle_speed_mps {
+                self.motion = None;
+                self.watchdog.disarm();
+                let dl = l - m.start_m.0;
+                let dr = r - m.start_m.1;
+                return Ok(Some(MotionReport {
+                    distance_m: (0.5 * (dl + dr)).abs(),
+                    yaw_rad: (dr - dl) / g.track_width_m,
+                    collided: false,
+                }));
+            }
+            return Ok(None);
+        }
+        if force || self.now >= self.next_send {
+            self.next_send = self.now + self.cfg.command_period;
+            let (vl, vr) = (self.wheel_speed(rem.0), self.wheel_speed(rem.1));
+            self.send_setpoints(vl, vr)?;
+        }
+        Ok(None)
+    }
+}
+
+impl<B: CanBus> DriveBase for OdriveBase<B> {
+    fn execute(&mut self, action: Action) -> Result<(), HalError> {
+        if let Some(f) = self.fault {
+            return Err(f);
+        }
+        self.flush_pending_stop()?;
+        if self.phase != Phase::Ready {
+            return Err(HalError::Protocol(
+                "ODrive base not ready: call start() and wait until both axes are in closed loop",
+            ));
+        }
+        let (fwd, yaw) = action.nominal_motion();
+        let (al, ar) = self.cfg.geometry.wheel_arcs(fwd, yaw);
+        let start = self.travel_m();
+        self.motion = Some(Motion {
+            start_m: start,
+            target_m: (start.0 + al, start.1 + ar),
+            armed: false,
+        });
+        self.watchdog.disarm();
+        // Issue the first setpoints now ("returns once the command has been issued").
+        match self.stream(true) {
+            Ok(_) => Ok(()),
+            Err(e) => {
+                self.motion = None;
+                Err(e)
+            }
+        }
+    }
+
+    fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
+        self.service(now)?;
+        let Some(m) = self.motion.as_mut() else {
+            return Ok(None);
+        };
+        if !m.armed {
+            m.armed = true;
+            self.watchdog.feed(now);
+        }
+        if let WatchdogState::Expired { .. } = self.watchdog.check(now) {
+            // The loop came back late: stop rather than resume a motion planned long ago.
+            self.counters.watchdog_expirations += 1;
+            self.motion = None;
+            self.send_stop()?;
+            return Err(HalError::Timeout {
+                what: "control loop (host command watchdog: no poll within command_timeout)",
+            });
+        }
+        self.watchdog.feed(now);
+        self.stream(false)
+    }
+
+    fn stop(&mut self) -> Result<(), HalError> {
+        self.motion = None;
+        self.watchdog.disarm();
+        self.send_stop().map_err(HalError::from)
+    }
+
+    fn status(&mut self) -> BaseStatus {
+        BaseStatus {
+            healthy: self.is_ready(),
+            moving: self.motion.is_some(),
+            collided: false,
+            error_bits: self.left.hb.axis_error | self.right.hb.axis_error,
+        }
+    }
+
+    fn motion_timeout(&self) -> Duration {
+        self.cfg.motion_timeout
+    }
+}
+
+impl<B: CanBus> Drop for OdriveBase<B> {
+    /// Drop guard (also runs on panic unwinding): zero velocity and IDLE, best effort.
+    fn drop(&mut self) {
+        if self.phase != Phase::Off {
+            let _ = self.send_stop();
+            let idle = Msg::SetAxisState {
+                state: axis_state::IDLE as u32,
+            };
+            let _ = self.send_both(|_| (idle, idle));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_validation_names_the_field() {
+        assert!(OdriveConfig::default().validate().is_ok());
+        let bad = OdriveConfig {
+            right_node: 0,
+            ..Default::default()
+        };
+        assert_eq!(bad.validate(), Err(ConfigError::SameNode(0)));
+        let bad = OdriveConfig {
+            left_node: 64,
+            ..Default::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("left_node"));
+        let mut bad = OdriveConfig::default();
+        bad.geometry.track_width_m = f64::NAN;
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("track_width_m"));
+    }
+
+    #[test]
+    fn turn_arcs_are_half_track_times_angle() {
+        let g = DriveGeometry::default();
+        let (l, r) = g.wheel_arcs(0.0, 10f64.to_radians());
+        assert!((r - 0.15 * 0.174_532_9).abs() < 1e-6);
+        assert!((l + r).abs() < 1e-12);
+        let (l, r) = g.wheel_arcs(0.25, 0.0);
+        assert_eq!((l, r), (0.25, 0.25));
+    }
+}
