@@ -5,10 +5,13 @@
 //! - `socketcan_bus` (Linux): SocketCAN transport.
 //! - [`odrive`]: ODrive CAN Simple codec (pure), the CAN drive base, simulated ODrive nodes.
 //! - [`watchdog`]: the host command watchdog.
+//! - [`camera`]: capture thread keeping the freshest frame, YUYV/MJPEG → RGB, crop/resize;
+//!   the V4L2 source is behind the `v4l2` feature (needs libclang to build).
 //!
 //! Dependencies point one way: this crate implements `runtime::hal` traits and never names
 //! the simulator crate.
 
+pub mod camera;
 pub mod can;
 pub mod inproc;
 pub mod odrive;
