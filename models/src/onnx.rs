@@ -27,7 +27,11 @@ impl GraphBuilder {
 
     /// Adds an f32 initializer and returns its name.
     pub fn init_f32(&mut self, stem: &str, dims: &[usize], data: &[f32]) -> String {
-        assert_eq!(dims.iter().product::<usize>(), data.len(), "{stem}: dims vs data");
+        assert_eq!(
+            dims.iter().product::<usize>(),
+            data.len(),
+            "{stem}: dims vs data"
+        );
         let name = self.fresh(stem);
         let raw_data = data.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.initializers.push(pb::TensorProto {

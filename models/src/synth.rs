@@ -94,7 +94,14 @@ enum Shape {
 pub struct Texture {
     shapes: Vec<(Shape, f32)>,
     background: f32,
+    /// Uniform grid over the extent: per bin, indices of the shapes whose bounding box
+    /// touches it (ascending, so the last covering one still wins).
+    bins: Vec<Vec<u32>>,
+    bin_size: f64,
+    bins_per_side: usize,
 }
+
+const BIN: f64 = 16.0;
 
 /// SplitMix64: small, deterministic, good enough for textures.
 struct Rng(u64);
@@ -142,15 +149,49 @@ impl Texture {
             };
             shapes.push((shape, grey));
         }
+        let bins_per_side = (extent / BIN).ceil() as usize + 1;
+        let mut bins = vec![Vec::new(); bins_per_side * bins_per_side];
+        for (i, (shape, _)) in shapes.iter().enumerate() {
+            let (cx, cy, r) = match *shape {
+                Shape::Rect { cx, cy, hw, hh, .. } => (cx, cy, (hw * hw + hh * hh).sqrt()),
+                Shape::Disc { cx, cy, r } => (cx, cy, r),
+            };
+            let lo = |v: f64| {
+                ((v - r) / BIN)
+                    .floor()
+                    .clamp(0.0, (bins_per_side - 1) as f64) as usize
+            };
+            let hi = |v: f64| {
+                ((v + r) / BIN)
+                    .floor()
+                    .clamp(0.0, (bins_per_side - 1) as f64) as usize
+            };
+            for by in lo(cy)..=hi(cy) {
+                for bx in lo(cx)..=hi(cx) {
+                    bins[by * bins_per_side + bx].push(i as u32);
+                }
+            }
+        }
         Texture {
             shapes,
             background: 0.5,
+            bins,
+            bin_size: BIN,
+            bins_per_side,
         }
     }
 
     /// Grey level in [0, 1] at texture point `(x, y)`: the last shape covering it.
     pub fn at(&self, x: f64, y: f64) -> f32 {
-        for (shape, g) in self.shapes.iter().rev() {
+        if x < 0.0 || y < 0.0 {
+            return self.background;
+        }
+        let (bx, by) = ((x / self.bin_size) as usize, (y / self.bin_size) as usize);
+        if bx >= self.bins_per_side || by >= self.bins_per_side {
+            return self.background;
+        }
+        for &i in self.bins[by * self.bins_per_side + bx].iter().rev() {
+            let (shape, g) = &self.shapes[i as usize];
             let inside = match *shape {
                 Shape::Rect {
                     cx,
@@ -195,6 +236,31 @@ impl Texture {
         }
         f
     }
+}
+
+/// `n` varied textured frames (a new texture, rotation, scale and shift each), seeded; for
+/// fitting data-dependent parts (VLAD centroids) until training-scene renders are used.
+pub fn training_frames(n: usize, w: u32, h: u32, seed: u64) -> Vec<Frame> {
+    let mut r = Rng(seed ^ 0x5EED_F00D);
+    (0..n)
+        .map(|i| {
+            let tex = Texture::random(
+                seed.wrapping_mul(1000).wrapping_add(i as u64),
+                600.0,
+                1400,
+                r.range(10.0, 40.0),
+            );
+            let hm = similarity(
+                0.0,
+                0.0,
+                r.range(-30.0, 30.0),
+                r.range(0.7, 1.4),
+                r.range(100.0, 300.0),
+                r.range(100.0, 300.0),
+            );
+            tex.render(w, h, &hm)
+        })
+        .collect()
 }
 
 #[cfg(test)]

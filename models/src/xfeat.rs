@@ -18,6 +18,7 @@ use runtime::onnx_extractor::contract;
 use tract_onnx::pb;
 
 use crate::onnx::{self, attr_int, attr_ints, value_info, GraphBuilder};
+use crate::vlad::{add_vlad_head, VladParams};
 use crate::weights::{StateDict, XFEAT_DIST, XFEAT_PT_IN_WHEEL, XFEAT_PT_SHA256};
 use crate::ModelsError;
 
@@ -25,6 +26,8 @@ use crate::ModelsError;
 const EPS: f32 = 1e-5;
 /// Version of this converter's graph layout, stored in the metadata.
 pub const XFEAT_ONNX_VERSION: &str = "xfeat-onnx/1";
+/// Metadata key describing the global head.
+pub const META_GLOBAL: &str = "kprl.global";
 
 /// What to build.
 #[derive(Clone, Debug, PartialEq)]
@@ -32,6 +35,8 @@ pub struct XFeatConfig {
     /// Input width and height in pixels; multiples of 8 (the cell size).
     pub width: u32,
     pub height: u32,
+    /// The NetVLAD-style global head (output `global`), if fitted.
+    pub vlad: Option<VladParams>,
 }
 
 impl Default for XFeatConfig {
@@ -39,6 +44,7 @@ impl Default for XFeatConfig {
         XFeatConfig {
             width: 160,
             height: 120,
+            vlad: None,
         }
     }
 }
@@ -145,10 +151,24 @@ impl Net<'_> {
     }
 
     /// Plain Conv with bias from the state dict (`<prefix>.weight`, `<prefix>.bias`).
-    fn plain(&mut self, x: &str, prefix: &str, cin: usize, cout: usize) -> Result<String, ModelsError> {
+    fn plain(
+        &mut self,
+        x: &str,
+        prefix: &str,
+        cin: usize,
+        cout: usize,
+    ) -> Result<String, ModelsError> {
         let shape = [cout, cin, 1, 1];
-        let w = self.sd.get_shaped(&format!("{prefix}.weight"), &shape)?.data.clone();
-        let b = self.sd.get_shaped(&format!("{prefix}.bias"), &[cout])?.data.clone();
+        let w = self
+            .sd
+            .get_shaped(&format!("{prefix}.weight"), &shape)?
+            .data
+            .clone();
+        let b = self
+            .sd
+            .get_shaped(&format!("{prefix}.bias"), &[cout])?
+            .data
+            .clone();
         Ok(self.conv(x, (&shape, &w), &b, 1, 0))
     }
 
@@ -207,7 +227,10 @@ pub fn build_xfeat(sd: &StateDict, cfg: &XFeatConfig) -> Result<pb::ModelProto, 
     t = n.basic(&t, "block1.1", 4, 8, 3, 2, 1)?;
     t = n.basic(&t, "block1.2", 8, 8, 3, 1, 1)?;
     let x1 = n.basic(&t, "block1.3", 8, 24, 3, 2, 1)?;
-    let (h1, w1) = (conv_out(conv_out(h, 3, 2, 1), 3, 2, 1), conv_out(conv_out(w, 3, 2, 1), 3, 2, 1));
+    let (h1, w1) = (
+        conv_out(conv_out(h, 3, 2, 1), 3, 2, 1),
+        conv_out(conv_out(w, 3, 2, 1), 3, 2, 1),
+    );
     if (h1, w1) != (h / 4, w / 4) {
         return Err(ModelsError::Config(format!(
             "input {w}x{h}: block1 ({w1}x{h1}) and skip1 ({}x{}) disagree",
@@ -240,11 +263,19 @@ pub fn build_xfeat(sd: &StateDict, cfg: &XFeatConfig) -> Result<pb::ModelProto, 
     let s345 = n.g.node("Add", &[&s34, &u5], vec![], None);
     t = n.basic(&s345, "block_fusion.0", 64, 64, 3, 1, 1)?;
     t = n.basic(&t, "block_fusion.1", 64, 64, 3, 1, 1)?;
-    let fw = sd.get_shaped("block_fusion.2.weight", &[64, 64, 1, 1])?.data.clone();
+    let fw = sd
+        .get_shaped("block_fusion.2.weight", &[64, 64, 1, 1])?
+        .data
+        .clone();
     let fb = sd.get_shaped("block_fusion.2.bias", &[64])?.data.clone();
     let wn = n.g.init_f32("w", &[64, 64, 1, 1], &fw);
     let bn = n.g.init_f32("b", &[64], &fb);
-    let feats = n.g.node("Conv", &[&t, &wn, &bn], vec![attr_ints("kernel_shape", &[1, 1])], Some(contract::OUT_FEATS));
+    let feats = n.g.node(
+        "Conv",
+        &[&t, &wn, &bn],
+        vec![attr_ints("kernel_shape", &[1, 1])],
+        Some(contract::OUT_FEATS),
+    );
 
     // Reliability head.
     t = n.basic(&feats, "heatmap_head.0", 64, 64, 1, 1, 0)?;
@@ -256,28 +287,63 @@ pub fn build_xfeat(sd: &StateDict, cfg: &XFeatConfig) -> Result<pb::ModelProto, 
     let k0 = sd.get_shaped("keypoint_head.0.layer.0.weight", &[64, 64, 1, 1])?;
     let (inv, shift) = n.bn("keypoint_head.0", 64)?;
     // Weight [o, 0, ky, kx] = w[o, ky * 8 + kx]: the same flat layout, scaled per output.
-    let k0w: Vec<f32> = k0.data.iter().enumerate().map(|(i, v)| v * inv[i / 64]).collect();
+    let k0w: Vec<f32> = k0
+        .data
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v * inv[i / 64])
+        .collect();
     let y = n.conv(&xn, (&[64, 1, 8, 8], &k0w), &shift, 8, 0);
     t = n.g.node("Relu", &[&y], vec![], None);
     t = n.basic(&t, "keypoint_head.1", 64, 64, 1, 1, 0)?;
     t = n.basic(&t, "keypoint_head.2", 64, 64, 1, 1, 0)?;
-    let kw = sd.get_shaped("keypoint_head.3.weight", &[65, 64, 1, 1])?.data.clone();
+    let kw = sd
+        .get_shaped("keypoint_head.3.weight", &[65, 64, 1, 1])?
+        .data
+        .clone();
     let kb = sd.get_shaped("keypoint_head.3.bias", &[65])?.data.clone();
     let wn = n.g.init_f32("w", &[65, 64, 1, 1], &kw);
     let bn = n.g.init_f32("b", &[65], &kb);
-    n.g.node("Conv", &[&t, &wn, &bn], vec![attr_ints("kernel_shape", &[1, 1])], Some(contract::OUT_KEYPOINTS));
+    n.g.node(
+        "Conv",
+        &[&t, &wn, &bn],
+        vec![attr_ints("kernel_shape", &[1, 1])],
+        Some(contract::OUT_KEYPOINTS),
+    );
 
     let (hc, wc) = (h / 8, w / 8);
-    let metadata = metadata(cfg, 0);
+    let mut outputs = vec![
+        value_info(contract::OUT_FEATS, &[1, 64, hc, wc]),
+        value_info(contract::OUT_KEYPOINTS, &[1, 65, hc, wc]),
+        value_info(contract::OUT_HEATMAP, &[1, 1, hc, wc]),
+    ];
+    let mut global_dim = 0;
+    if let Some(v) = &cfg.vlad {
+        if v.dim != 64 || v.centroids.len() != v.k * 64 || v.k == 0 {
+            return Err(ModelsError::Config(format!(
+                "VLAD head: {} centroids of dim {} (need k x 64)",
+                v.k, v.dim
+            )));
+        }
+        add_vlad_head(&mut n.g, &feats, hc, wc, v, contract::OUT_GLOBAL);
+        global_dim = v.global_dim();
+        outputs.push(value_info(contract::OUT_GLOBAL, &[1, global_dim]));
+    }
+    let mut metadata = metadata(cfg, global_dim);
+    if let Some(v) = &cfg.vlad {
+        metadata.push((
+            META_GLOBAL.to_string(),
+            format!(
+                "NetVLAD-style on feats: K = {}, alpha = {}, intra-norm + L2; centroids: {}",
+                v.k, v.alpha, v.source
+            ),
+        ));
+    }
     Ok(onnx::model(
         "xfeat",
         n.g,
         vec![value_info(contract::INPUT, &[1, 1, h, w])],
-        vec![
-            value_info(contract::OUT_FEATS, &[1, 64, hc, wc]),
-            value_info(contract::OUT_KEYPOINTS, &[1, 65, hc, wc]),
-            value_info(contract::OUT_HEATMAP, &[1, 1, hc, wc]),
-        ],
+        outputs,
         &metadata,
     ))
 }

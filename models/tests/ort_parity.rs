@@ -18,7 +18,8 @@ fn have_ort() -> bool {
         .map(|o| o.status.success())
         .unwrap_or(false);
     if !ok {
-        let msg = "SKIPPED: python3 with onnxruntime + numpy not found (pip install onnxruntime numpy)";
+        let msg =
+            "SKIPPED: python3 with onnxruntime + numpy not found (pip install onnxruntime numpy)";
         if std::env::var("KPRL_REQUIRE_ORT").as_deref() == Ok("1") {
             panic!("{msg}");
         }
@@ -39,10 +40,24 @@ fn tract_equals_onnxruntime() {
     }
     let Some(wheel) = wheel() else { return };
     let sd = state_dict(&wheel);
-    let model_path = build_onnx(&sd, "xfeat_parity");
+    // With the VLAD head, so the `global` output is compared too.
+    let mut cfg = kprl_models::xfeat::XFeatConfig::default();
+    let fit = kprl_models::VladFit {
+        k: 16,
+        images: 16,
+        seed: 3,
+    };
+    cfg.vlad = Some(kprl_models::fit_vlad(&sd, &cfg, &fit).unwrap());
+    let model = kprl_models::xfeat::build_xfeat(&sd, &cfg).unwrap();
+    let model_path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("xfeat_parity.onnx");
+    std::fs::write(&model_path, kprl_models::onnx::encode(&model)).unwrap();
     let (w, h) = (160usize, 120usize);
     let tex = Texture::random(7, 500.0, 900, 22.0);
-    let frame = tex.render(w as u32, h as u32, &synth::similarity(0.0, 0.0, 0.0, 1.0, 100.0, 100.0));
+    let frame = tex.render(
+        w as u32,
+        h as u32,
+        &synth::similarity(0.0, 0.0, 0.0, 1.0, 100.0, 100.0),
+    );
     let gray: Vec<f32> = frame
         .rgb
         .chunks_exact(3)
@@ -67,7 +82,10 @@ fn tract_equals_onnxruntime() {
     for (i, o) in model.output_outlets().unwrap().iter().enumerate() {
         let name = model.outlet_label(*o).unwrap().to_string();
         let v = outs[i].try_as_plain_ram().unwrap();
-        write_f32(&dir.join(format!("{name}.bin")), v.as_slice::<f32>().unwrap());
+        write_f32(
+            &dir.join(format!("{name}.bin")),
+            v.as_slice::<f32>().unwrap(),
+        );
     }
     let out = Command::new("python3")
         .arg(repo_root().join("scripts/ort_parity.py"))

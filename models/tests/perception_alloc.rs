@@ -44,7 +44,9 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn lcg(s: &mut u64) -> f32 {
-    *s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    *s = s
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     ((*s >> 40) as f32) / (1u64 << 24) as f32
 }
 
@@ -81,7 +83,10 @@ fn post_processing_and_matching_do_not_allocate() {
         step(&mut pp, &mut a, &mut b, &mut m);
     }
     let allocs = allocs() - before;
-    assert_eq!(allocs, 0, "{allocs} allocations in 1000 post-process + match steps");
+    assert_eq!(
+        allocs, 0,
+        "{allocs} allocations in 1000 post-process + match steps"
+    );
 }
 
 #[test]
@@ -92,7 +97,11 @@ fn report_allocations_of_a_full_extract() {
     let mut ex = common::load(&path);
     let (w, h) = ex.input_size();
     let tex = kprl_models::synth::Texture::random(3, 500.0, 900, 22.0);
-    let frame = tex.render(w, h, &kprl_models::synth::similarity(0.0, 0.0, 0.0, 1.0, 90.0, 90.0));
+    let frame = tex.render(
+        w,
+        h,
+        &kprl_models::synth::similarity(0.0, 0.0, 0.0, 1.0, 90.0, 90.0),
+    );
     let mut out = Features::boxed(w, h, ex.desc_dim());
     for _ in 0..3 {
         ex.extract(&frame, &mut out).unwrap();

@@ -36,8 +36,14 @@ fn xfeat_matches_reproject_within_3px() {
             }
         }
         let frac = good as f64 / all.max(1) as f64;
-        println!("{name}: {good} / {all} = {:.1} % of matches within 3 px", 100.0 * frac);
-        assert!(all >= 36 && frac >= 0.8, "{name}: {good} / {all} within 3 px");
+        println!(
+            "{name}: {good} / {all} = {:.1} % of matches within 3 px",
+            100.0 * frac
+        );
+        assert!(
+            all >= 36 && frac >= 0.8,
+            "{name}: {good} / {all} within 3 px"
+        );
     }
 }
 
@@ -45,7 +51,10 @@ fn xfeat_matches_reproject_within_3px() {
 #[test]
 fn zeroed_conv_layer_fails_the_check() {
     let Some(wheel) = wheel() else { return };
-    for layer in ["block_fusion.0.layer.0.weight", "keypoint_head.1.layer.0.weight"] {
+    for layer in [
+        "block_fusion.0.layer.0.weight",
+        "keypoint_head.1.layer.0.weight",
+    ] {
         let mut sd = state_dict(&wheel);
         sd.get_mut(layer).unwrap().data.fill(0.0);
         let path = build_onnx(&sd, "xfeat_zeroed");
@@ -53,7 +62,10 @@ fn zeroed_conv_layer_fails_the_check() {
         let (name, warp) = &warps()[0];
         let r = check_pair(&mut ex, 1, warp);
         println!("{layer} zeroed, {name}: {r:?}");
-        assert!(!r.passes(), "{layer} zeroed and the check still passes: {r:?}");
+        assert!(
+            !r.passes(),
+            "{layer} zeroed and the check still passes: {r:?}"
+        );
     }
 }
 
@@ -80,18 +92,42 @@ fn wrong_contract_is_refused_naming_the_culprit() {
             }
         }
     }
-    g.output.iter_mut().find(|o| o.name == "heatmap").unwrap().name = "reliability".into();
+    g.output
+        .iter_mut()
+        .find(|o| o.name == "heatmap")
+        .unwrap()
+        .name = "reliability".into();
     let err = OnnxExtractor::load(write(&m, "renamed.onnx"), &cfg).unwrap_err();
     println!("{err}");
-    assert!(matches!(err, LoadError::MissingOutput { name: "heatmap", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            LoadError::MissingOutput {
+                name: "heatmap",
+                ..
+            }
+        ),
+        "{err}"
+    );
     assert!(err.to_string().contains("heatmap"));
 
     // Metadata says 160x120 but the graph is built for 64x64: shapes disagree.
-    let mut m = build_xfeat(&sd, &XFeatConfig { width: 64, height: 64 }).unwrap();
+    let mut m = build_xfeat(
+        &sd,
+        &XFeatConfig {
+            width: 64,
+            height: 64,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     m.metadata_props = good.metadata_props.clone();
     let err = OnnxExtractor::load(write(&m, "wrong_size.onnx"), &cfg).unwrap_err();
     println!("{err}");
-    assert!(matches!(err, LoadError::Tract { .. } | LoadError::Shape { .. }), "{err}");
+    assert!(
+        matches!(err, LoadError::Tract { .. } | LoadError::Shape { .. }),
+        "{err}"
+    );
 
     // Not an ONNX file at all.
     let p = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("garbage.onnx");

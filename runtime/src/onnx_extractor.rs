@@ -22,8 +22,8 @@ use std::path::Path;
 
 use heapless::Vec as HVec;
 use tract_onnx::prelude::*;
-use tract_onnx::tract_hir::infer::Factoid;
 use tract_onnx::tract_core::plan::SimpleState;
+use tract_onnx::tract_hir::infer::Factoid;
 
 use crate::features::{Features, Keypoint, MAX_DESC_DIM, MAX_GLOBAL_DIM, MAX_KEYPOINTS};
 use crate::msg::Frame;
@@ -149,6 +149,8 @@ struct Cand {
 
 impl PostProcess {
     /// Buffers for `width x height` inputs (multiples of [`contract::CELL`]).
+    // `is_multiple_of` needs Rust 1.87; the workspace's rust-version is 1.85.
+    #[allow(clippy::manual_is_multiple_of)]
     pub fn new(
         width: usize,
         height: usize,
@@ -369,7 +371,12 @@ impl PostProcess {
                 *v += s * feats[c * plane + cell];
             }
         }
-        let norm = desc[..d].iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        let norm = desc[..d]
+            .iter()
+            .map(|v| v * v)
+            .sum::<f32>()
+            .sqrt()
+            .max(1e-12);
         for v in &mut desc[..d] {
             *v /= norm;
         }
@@ -392,6 +399,13 @@ fn insert_top(top: &mut HVec<Cand, MAX_KEYPOINTS>, c: Cand, k: usize) {
         .position(|t| c.score > t.score)
         .unwrap_or(top.len());
     let _ = top.insert(pos, c);
+}
+
+/// Writes the contract's input, BT.601 luma / 255, of `frame` into `out` (`width * height`).
+pub fn luma_into(frame: &Frame, out: &mut [f32]) {
+    for (g, px) in out.iter_mut().zip(frame.rgb.chunks_exact(3)) {
+        *g = (0.299 * px[0] as f32 + 0.587 * px[1] as f32 + 0.114 * px[2] as f32) / 255.0;
+    }
 }
 
 /// An ONNX extractor run by tract. See the module docs.
@@ -421,7 +435,10 @@ impl std::fmt::Debug for OnnxExtractor {
 }
 
 fn shape_str(f: &TypedFact) -> String {
-    format!("{:?}", f.shape.iter().map(|d| d.to_string()).collect::<Vec<_>>())
+    format!(
+        "{:?}",
+        f.shape.iter().map(|d| d.to_string()).collect::<Vec<_>>()
+    )
 }
 
 fn concrete(f: &TypedFact) -> Option<Vec<usize>> {
@@ -471,7 +488,10 @@ impl OnnxExtractor {
 
         // The input.
         let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
-        let in_names: Vec<String> = inputs.iter().map(|o| model.node(o.node).name.clone()).collect();
+        let in_names: Vec<String> = inputs
+            .iter()
+            .map(|o| model.node(o.node).name.clone())
+            .collect();
         let Some(in_ix) = in_names.iter().position(|n| n == contract::INPUT) else {
             return Err(LoadError::MissingInput {
                 path: p,
@@ -498,7 +518,10 @@ impl OnnxExtractor {
                 })
                 .transpose()
         };
-        let (mw, mh) = (parse(contract::META_INPUT_WIDTH)?, parse(contract::META_INPUT_HEIGHT)?);
+        let (mw, mh) = (
+            parse(contract::META_INPUT_WIDTH)?,
+            parse(contract::META_INPUT_HEIGHT)?,
+        );
         let (w, h) = match (mw, mh) {
             (Some(w), Some(h)) => (w, h),
             _ => {
@@ -652,9 +675,7 @@ impl Extractor for OnnxExtractor {
             });
         }
         out.clear();
-        for (g, px) in self.gray.iter_mut().zip(frame.rgb.chunks_exact(3)) {
-            *g = (0.299 * px[0] as f32 + 0.587 * px[1] as f32 + 0.114 * px[2] as f32) / 255.0;
-        }
+        luma_into(frame, &mut self.gray);
         let shape = [1, 1, self.height as usize, self.width as usize];
         let input = Tensor::from_shape(&shape, &self.gray)
             .map_err(|_| PerceptionError::Inference("building the input tensor"))?;
@@ -674,7 +695,9 @@ impl Extractor for OnnxExtractor {
         if self.outputs[3].is_some() {
             let g = get(3)?;
             out.global.clear();
-            let _ = out.global.extend_from_slice(&g[..g.len().min(MAX_GLOBAL_DIM)]);
+            let _ = out
+                .global
+                .extend_from_slice(&g[..g.len().min(MAX_GLOBAL_DIM)]);
         }
         Ok(())
     }

@@ -79,7 +79,10 @@ impl PairReport {
 
     /// The acceptance check: >= 48 keypoints each, >= 12 matches, >= 80 % within 3 px.
     pub fn passes(&self) -> bool {
-        self.keypoints_a >= 48 && self.keypoints_b >= 48 && self.matches >= 12 && self.fraction() >= 0.8
+        self.keypoints_a >= 48
+            && self.keypoints_b >= 48
+            && self.matches >= 12
+            && self.fraction() >= 0.8
     }
 }
 
@@ -136,5 +139,8 @@ pub fn warps() -> Vec<(&'static str, Homography)> {
     let shift = synth::similarity(0.0, 0.0, 0.0, 1.0, 7.0, -4.0);
     let mut persp = synth::similarity(80.0, 60.0, 6.0, 1.06, 3.0, 2.0);
     persp[2][0] = 2e-4;
-    vec![("shift (7, -4) px", shift), ("rot 6 deg, scale 1.06, perspective", persp)]
+    vec![
+        ("shift (7, -4) px", shift),
+        ("rot 6 deg, scale 1.06, perspective", persp),
+    ]
 }
