@@ -40,6 +40,8 @@ impl ExitKind {
 pub struct Failure {
     pub kind: ExitKind,
     pub error: anyhow::Error,
+    /// The control loop stopped the base before this error reached `main`.
+    pub stopped_base: bool,
 }
 
 impl Failure {
@@ -47,6 +49,7 @@ impl Failure {
         Failure {
             kind,
             error: error.into(),
+            stopped_base: false,
         }
     }
     pub fn config(error: impl Into<anyhow::Error>) -> Self {
@@ -59,7 +62,10 @@ impl Failure {
 
 impl From<LoopError> for Failure {
     fn from(e: LoopError) -> Self {
-        Failure::new(ExitKind::of_loop_error(&e), e)
+        Failure {
+            stopped_base: true,
+            ..Failure::new(ExitKind::of_loop_error(&e), e)
+        }
     }
 }
 

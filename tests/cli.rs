@@ -124,3 +124,37 @@ fn invalid_interface_name_is_rejected() {
         stderr(&o)
     );
 }
+
+#[test]
+fn ctrl_c_stops_the_base_and_exits_130() {
+    use std::io::{BufRead, BufReader};
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+        .args(["--backend", "sim", "--episodes", "50", "--latency-ms", "50"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until the loop is running (it announces itself on stderr), then send SIGINT.
+    let mut err = BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    err.read_line(&mut line).unwrap();
+    assert!(line.contains("running"), "{line}");
+    let pid = child.id().to_string();
+    let kill = Command::new("kill").args(["-INT", &pid]).status().unwrap();
+    assert!(kill.success());
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut err, &mut rest).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130), "stderr: {rest}");
+    assert!(
+        rest.contains("stop requested") && rest.contains("base stopped"),
+        "{rest}"
+    );
+    // The summary is still printed, with the interrupted episode marked.
+    let so = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        so.contains("kprl-run summary") && so.contains("FAULT: stop requested"),
+        "{so}"
+    );
+}

@@ -278,10 +278,11 @@ fn commands_are_issued_exactly_at_t0_plus_latency() {
 #[test]
 fn overruns_are_counted_and_skipped_under_skip() {
     let r = rig(0);
-    // 2 of every 4 steps overrun the 20 ms budget.
+    // The schedule cycles over extract calls: the goal takes index 0, then the steps see
+    // 30, 10, 25, 5, ...: 2 of every 4 steps overrun the 20 ms budget.
     let mut lp = build(
         &r,
-        vec![0, 5, 30, 10, 25],
+        vec![5, 30, 10, 25],
         loop_cfg(20, OverrunPolicy::Skip, 40),
         ServoPolicy::default(),
     );

@@ -46,6 +46,10 @@ impl Stage {
 
 const MAX_NS: u64 = 100_000_000_000;
 
+/// A command issued this long after its deadline counts as a late issue. Spinning lands
+/// within a few microseconds; 100 us means the OS preempted the loop near the deadline.
+pub const LATE_ISSUE_NS: i64 = 100_000;
+
 fn new_hist() -> Histogram<u64> {
     // Fixed bounds, so `record` never resizes (never allocates).
     let mut h = Histogram::new_with_bounds(1, MAX_NS, 3).expect("static histogram bounds");
@@ -68,7 +72,8 @@ pub struct LoopStats {
     stages: [Histogram<u64>; 6],
     /// |command issue time - deadline|.
     jitter: Histogram<u64>,
-    /// Commands issued after the deadline (the work fit the budget but the wake-up was late).
+    /// Commands issued more than [`LATE_ISSUE_NS`] after the deadline (the work fit the
+    /// budget but the OS woke the loop late).
     pub late_issues: u64,
     pub steps: u64,
     pub commands: u64,
@@ -107,7 +112,7 @@ impl LoopStats {
     /// correct loop never does).
     #[inline]
     pub fn record_jitter(&mut self, signed_ns: i64) {
-        if signed_ns > 0 {
+        if signed_ns > LATE_ISSUE_NS {
             self.late_issues += 1;
         }
         self.jitter
@@ -197,8 +202,9 @@ mod tests {
         assert!(p.max_ns >= 1_000_000 - 1000);
         s.record_jitter(-3_000);
         s.record_jitter(7_000);
+        s.record_jitter(LATE_ISSUE_NS + 1);
         assert_eq!(s.late_issues, 1);
-        assert!(s.jitter().max_ns >= 6_990);
+        assert!(s.jitter().max_ns >= 100_000);
         assert!(s.table().contains("deadline jitter"));
     }
 }

@@ -85,6 +85,10 @@ fn main() {
     let args = Args::parse();
     match try_main(args) {
         Ok(()) => {}
+        Err(f) if f.stopped_base => {
+            eprintln!("kprl-run: base stopped: {:#}", f.error);
+            std::process::exit(f.kind.code());
+        }
         Err(f) => {
             eprintln!("kprl-run: error: {:#}", f.error);
             std::process::exit(f.kind.code());

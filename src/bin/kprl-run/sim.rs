@@ -101,6 +101,10 @@ pub fn run(
     )
     .context("building the control loop")
     .map_err(Failure::config)?;
+    eprintln!(
+        "kprl-run: running {} episode(s) on the simulator ({world}); Ctrl-C stops the base and exits",
+        eps.len()
+    );
     let mut goal = Frame::new(width, height);
     let mut results = Vec::new();
     let mut fault = None;
