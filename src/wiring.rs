@@ -1,6 +1,7 @@
 //! Builds the extractor and policy a config names.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context as _, Result};
+use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::config::Config;
 use runtime::perception::Extractor;
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
@@ -17,10 +18,19 @@ pub fn build_extractor(cfg: &Config) -> Result<Box<dyn Extractor>> {
         other if other.starts_with("builtin:") => bail!(
             "models.extractor = {other:?}: unknown builtin; the builtin extractor is \"builtin:patch\""
         ),
-        path => bail!(
-            "models.extractor = {path:?}: ONNX extractors are not supported by this build yet; \
-             use \"builtin:patch\""
-        ),
+        path => {
+            let ex = OnnxExtractor::load(path, &OnnxExtractorConfig::default())
+                .with_context(|| format!("models.extractor = {path:?}"))?;
+            if ex.input_size() != (w, h) {
+                let (ew, eh) = ex.input_size();
+                bail!(
+                    "models.extractor = {path:?} takes {ew}x{eh} input, but models.input_width x \
+                     models.input_height is {w}x{h}: set them to {ew} and {eh}, or build the \
+                     extractor at {w}x{h}"
+                );
+            }
+            Ok(Box::new(ex))
+        }
     }
 }
 
