@@ -71,6 +71,8 @@ impl Default for SimConfig {
 struct EpisodeState {
     episode: Episode,
     field: DistanceField,
+    /// The oracle expert has reached the goal area and is turning to the goal heading.
+    oracle_aligning: bool,
 }
 
 struct Pending {
@@ -265,6 +267,7 @@ impl SimBackend {
         w.episode = Some(EpisodeState {
             episode: episode.clone(),
             field,
+            oracle_aligning: false,
         });
         Ok(())
     }
@@ -392,13 +395,14 @@ impl SimBackend {
         })
     }
 
-    /// A shortest-path-following expert (knows the map): turns toward a point 0.5 m ahead
-    /// on the geodesic path, walks when facing it, and near the goal turns to the goal
-    /// heading. For sanity checks and demonstrations; `None` without an episode.
+    /// A shortest-path-following expert (knows the map): heads for the farthest point of
+    /// the geodesic path within 0.6 m that it can reach in a straight line, walks when
+    /// facing it, and once within 0.5 m of the goal turns
+    /// to the goal heading (turn drift stays well inside the 1 m radius). For sanity checks and demonstrations; `None` without an episode.
     pub fn oracle_action(&self) -> Option<Action> {
-        let w = lock(&self.world);
-        let e = w.episode.as_ref()?;
+        let mut w = lock(&self.world);
         let p = w.pose;
+        let e = w.episode.as_mut()?;
         let d = e.field.at(p.x as f32, p.y as f32) as f64;
         let turn_to = |err: f64| {
             if err > 0.0 {
@@ -407,17 +411,33 @@ impl SimBackend {
                 Action::TurnRight
             }
         };
-        if d < 0.6 {
+        // Hysteresis: turning drifts the agent a few cm, which must not flip it back to
+        // path following.
+        e.oracle_aligning = d < 0.5 || (e.oracle_aligning && d < 0.95);
+        if e.oracle_aligning {
             return Some(turn_to(wrap_angle(e.episode.goal.yaw - p.yaw)));
         }
         let path = e.field.path_from(p.x as f32, p.y as f32);
-        let mut acc = 0.0f64;
-        let mut target = *path.last()?;
+        let (px, py) = (p.x as f32, p.y as f32);
+        let clear = |tx: f32, ty: f32| {
+            let len = (tx - px).hypot(ty - py);
+            let n = (len / 0.04).ceil().max(1.0) as usize;
+            (1..=n).all(|k| {
+                let t = k as f32 / n as f32;
+                !self
+                    .scene
+                    .disk_collides(px + (tx - px) * t, py + (ty - py) * t, AGENT_RADIUS)
+            })
+        };
+        let mut target = *path.get(1).or(path.last())?;
+        let mut acc = 0.0f32;
         for win in path.windows(2) {
-            acc += ((win[1].0 - win[0].0) as f64).hypot((win[1].1 - win[0].1) as f64);
-            if acc >= 0.5 {
-                target = win[1];
+            acc += (win[1].0 - win[0].0).hypot(win[1].1 - win[0].1);
+            if acc > 0.6 {
                 break;
+            }
+            if clear(win[1].0, win[1].1) {
+                target = win[1];
             }
         }
         let want = (target.1 as f64 - p.y).atan2(target.0 as f64 - p.x);

@@ -57,22 +57,22 @@ impl EpisodeSet {
     pub fn save(&self, path: &Path) -> Result<(), SimError> {
         let text = serde_json::to_string_pretty(self).map_err(|e| SimError::Json {
             path: path.display().to_string(),
-            source: e,
+            error: e,
         })?;
         std::fs::write(path, text).map_err(|e| SimError::Io {
             path: path.display().to_string(),
-            source: e,
+            error: e,
         })
     }
 
     pub fn load(path: &Path) -> Result<EpisodeSet, SimError> {
         let text = std::fs::read_to_string(path).map_err(|e| SimError::Io {
             path: path.display().to_string(),
-            source: e,
+            error: e,
         })?;
         serde_json::from_str(&text).map_err(|e| SimError::Json {
             path: path.display().to_string(),
-            source: e,
+            error: e,
         })
     }
 
@@ -156,6 +156,12 @@ fn view_clearance(scene: &Scene, pose: Pose) -> f64 {
     d
 }
 
+/// Nav cell centre coordinate in f64 (round numbers in episode files).
+fn centre_f64(a: usize) -> f64 {
+    // NAV_RES = 0.05 m, written in f64 so 0.05 stays 0.05
+    (a as f64 + 0.5) * 0.05
+}
+
 /// Samples one episode in `scene`, or `None` if this attempt found no valid start.
 pub fn sample_episode(scene: &Scene, rng: &mut Rng, id: u64) -> Option<Episode> {
     let cells: Vec<(usize, usize)> = scene.nav.navigable_cells().collect();
@@ -174,7 +180,7 @@ fn sample_with_cells(
     let (ga, gb) = cells[rng.index(cells.len())];
     let (gx, gy) = NavGrid::centre_of(ga, gb);
     let goal_yaw = rng.range_f64(-core::f64::consts::PI, core::f64::consts::PI);
-    let goal = Pose::new(gx as f64, gy as f64, goal_yaw);
+    let goal = Pose::new(centre_f64(ga), centre_f64(gb), goal_yaw);
     if view_clearance(scene, goal) < 1.0 {
         return None;
     }
@@ -199,7 +205,11 @@ fn sample_with_cells(
         .range_f64(START_ANGLE_MIN_DEG, START_ANGLE_MAX_DEG)
         .to_radians();
     let sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
-    let start = Pose::new(sx as f64, sy as f64, wrap_angle(goal_yaw + sign * off));
+    let start = Pose::new(
+        centre_f64(sa),
+        centre_f64(sb),
+        wrap_angle(goal_yaw + sign * off),
+    );
     Some(Episode {
         id,
         scene_seed: scene.seed,

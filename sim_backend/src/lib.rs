@@ -49,16 +49,13 @@ pub enum SimError {
     },
     #[error("no episode is set; call SimBackend::set_episode first")]
     NoEpisode,
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{path}: not a valid episode file: {source}")]
+    // The cause is part of the message (not a `#[source]`), so `{:#}` chains in anyhow
+    // don't print it twice.
+    #[error("{path}: {error}")]
+    Io { path: String, error: std::io::Error },
+    #[error("{path}: not a valid episode file: {error}")]
     Json {
         path: String,
-        #[source]
-        source: serde_json::Error,
+        error: serde_json::Error,
     },
 }
