@@ -159,8 +159,9 @@ def main():
             continue
         t = np.fromfile(p, dtype="<f4").reshape(o.shape)
         diff = float(np.abs(t - o).max())
+        mean = float(np.abs(t - o).mean())
         worst = max(worst, diff)
-        print(f"{name} {list(o.shape)}: max abs diff tract vs onnxruntime {diff:.3e} (|ort| max {float(np.abs(o).max()):.3g})")
+        print(f"{name} {list(o.shape)}: max abs diff tract vs onnxruntime {diff:.3e}, mean {mean:.3e} (|ort| max {float(np.abs(o).max()):.3g})")
     ok = worst <= a.tol
     if a.reference_wheel:
         ref = xfeat_forward(load_state_dict(a.reference_wheel), x[0])

@@ -10,6 +10,7 @@ pub const IR_VERSION: i64 = 7;
 
 const FLOAT: i32 = 1;
 const INT64: i32 = 7;
+const INT8: i32 = 3;
 
 /// Collects nodes and initializers; names outputs `<op>_<n>` unless told otherwise.
 #[derive(Default)]
@@ -39,6 +40,24 @@ impl GraphBuilder {
             dims: dims.iter().map(|&d| d as i64).collect(),
             data_type: FLOAT,
             raw_data,
+            ..Default::default()
+        });
+        name
+    }
+
+    /// Adds an i8 initializer and returns its name.
+    pub fn init_i8(&mut self, stem: &str, dims: &[usize], data: &[i8]) -> String {
+        assert_eq!(
+            dims.iter().product::<usize>(),
+            data.len(),
+            "{stem}: dims vs data"
+        );
+        let name = self.fresh(stem);
+        self.initializers.push(pb::TensorProto {
+            name: name.clone(),
+            dims: dims.iter().map(|&d| d as i64).collect(),
+            data_type: INT8,
+            raw_data: data.iter().map(|&v| v as u8).collect(),
             ..Default::default()
         });
         name
@@ -126,6 +145,21 @@ pub fn value_info(name: &str, dims: &[usize]) -> pb::ValueInfoProto {
                         })
                         .collect(),
                 }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+/// A float tensor ValueInfo of unknown shape (for extra, e.g. calibration, outputs).
+pub fn value_info_any(name: &str) -> pb::ValueInfoProto {
+    pb::ValueInfoProto {
+        name: name.to_string(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: FLOAT,
+                shape: None,
             })),
             ..Default::default()
         }),

@@ -37,6 +37,8 @@ pub struct XFeatConfig {
     pub height: u32,
     /// The NetVLAD-style global head (output `global`), if fitted.
     pub vlad: Option<VladParams>,
+    /// Build the int8 QDQ variant with these activation ranges.
+    pub int8: Option<Int8Calib>,
 }
 
 impl Default for XFeatConfig {
@@ -45,6 +47,7 @@ impl Default for XFeatConfig {
             width: 160,
             height: 120,
             vlad: None,
+            int8: None,
         }
     }
 }
@@ -82,7 +85,23 @@ fn transpose(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 struct Net<'a> {
     sd: &'a StateDict,
     g: GraphBuilder,
+    int8: Option<&'a Int8Calib>,
+    /// Input tensor names of the convs built by [`Net::conv`], in order (for calibration).
+    conv_inputs: Vec<String>,
 }
+
+/// Calibration of the int8 variant: the max |activation| seen at the input of each
+/// quantised conv, in the order the graph builds them, from [`crate::calibrate_int8`].
+/// (By order, not tensor name: the quantised graph's extra nodes shift the generated names.)
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct Int8Calib {
+    pub act_max: Vec<f32>,
+    /// What the ranges were measured on (stored in the metadata).
+    pub source: String,
+}
+
+/// Metadata key describing the quantisation.
+pub const META_QUANT: &str = "kprl.quantisation";
 
 impl Net<'_> {
     fn conv(
@@ -94,12 +113,49 @@ impl Net<'_> {
         pad: usize,
     ) -> String {
         let k = w.0[2] as i64;
-        let wn = self.g.init_f32("w", w.0, w.1);
+        let index = self.conv_inputs.len();
+        self.conv_inputs.push(x.to_string());
+        let (xin, wn) = match self.int8 {
+            Some(q) => {
+                // Activations: int8 symmetric per tensor, QuantizeLinear + DequantizeLinear.
+                let amax = q.act_max.get(index).copied().unwrap_or(0.0).max(1e-6);
+                let sn = self.g.init_f32("act_scale", &[], &[amax / 127.0]);
+                let zp = self.g.init_i8("act_zp", &[], &[0]);
+                let xq = self.g.node("QuantizeLinear", &[x, &sn, &zp], vec![], None);
+                let xd = self
+                    .g
+                    .node("DequantizeLinear", &[&xq, &sn, &zp], vec![], None);
+                // Weights: int8 symmetric per output channel.
+                let cout = w.0[0];
+                let per = w.1.len() / cout;
+                let mut ws = vec![0.0f32; cout];
+                let mut wq = vec![0i8; w.1.len()];
+                for o in 0..cout {
+                    let row = &w.1[o * per..(o + 1) * per];
+                    let m = row.iter().fold(0.0f32, |a, v| a.max(v.abs())).max(1e-12);
+                    ws[o] = m / 127.0;
+                    for (q, v) in wq[o * per..(o + 1) * per].iter_mut().zip(row) {
+                        *q = (v / ws[o]).round().clamp(-127.0, 127.0) as i8;
+                    }
+                }
+                let wqn = self.g.init_i8("w_q", w.0, &wq);
+                let wsn = self.g.init_f32("w_scale", &[cout], &ws);
+                let wzp = self.g.init_i8("w_zp", &[cout], &vec![0; cout]);
+                let wd = self.g.node(
+                    "DequantizeLinear",
+                    &[&wqn, &wsn, &wzp],
+                    vec![attr_int("axis", 0)],
+                    None,
+                );
+                (xd, wd)
+            }
+            None => (x.to_string(), self.g.init_f32("w", w.0, w.1)),
+        };
         let bn = self.g.init_f32("b", &[b.len()], b);
         let (s, p) = (stride as i64, pad as i64);
         self.g.node(
             "Conv",
-            &[x, &wn, &bn],
+            &[&xin, &wn, &bn],
             vec![
                 attr_ints("kernel_shape", &[k, k]),
                 attr_ints("strides", &[s, s]),
@@ -184,6 +240,14 @@ impl Net<'_> {
 
 /// Builds the XFeat extractor graph (contract [`contract`]) from an XFeat state dict.
 pub fn build_xfeat(sd: &StateDict, cfg: &XFeatConfig) -> Result<pb::ModelProto, ModelsError> {
+    build_graph(sd, cfg).map(|(m, _)| m)
+}
+
+/// [`build_xfeat`], also returning the input names of the quantisable convs.
+pub(crate) fn build_graph(
+    sd: &StateDict,
+    cfg: &XFeatConfig,
+) -> Result<(pb::ModelProto, Vec<String>), ModelsError> {
     let (w, h) = (cfg.width as usize, cfg.height as usize);
     if w == 0 || h == 0 || w % 8 != 0 || h % 8 != 0 {
         return Err(ModelsError::Config(format!(
@@ -193,6 +257,8 @@ pub fn build_xfeat(sd: &StateDict, cfg: &XFeatConfig) -> Result<pb::ModelProto, 
     let mut n = Net {
         sd,
         g: GraphBuilder::default(),
+        int8: cfg.int8.as_ref(),
+        conv_inputs: Vec::new(),
     };
     let x = contract::INPUT;
 
@@ -339,12 +405,31 @@ pub fn build_xfeat(sd: &StateDict, cfg: &XFeatConfig) -> Result<pb::ModelProto, 
             ),
         ));
     }
-    Ok(onnx::model(
-        "xfeat",
-        n.g,
-        vec![value_info(contract::INPUT, &[1, 1, h, w])],
-        outputs,
-        &metadata,
+    if let Some(q) = &cfg.int8 {
+        metadata.push((
+            META_QUANT.to_string(),
+            format!(
+                "int8 QDQ: {} convs with int8 symmetric per-channel weights and int8 symmetric \
+                 per-tensor activations (max calibration: {}); the output convs of feats and \
+                 keypoints, resizes and the global head in f32",
+                n.conv_inputs.len(),
+                q.source
+            ),
+        ));
+        if let Some((_, name)) = metadata.iter_mut().find(|(k, _)| k == contract::META_NAME) {
+            *name = "xfeat-int8".into();
+        }
+    }
+    let conv_inputs = std::mem::take(&mut n.conv_inputs);
+    Ok((
+        onnx::model(
+            "xfeat",
+            n.g,
+            vec![value_info(contract::INPUT, &[1, 1, h, w])],
+            outputs,
+            &metadata,
+        ),
+        conv_inputs,
     ))
 }
 

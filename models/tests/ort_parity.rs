@@ -35,6 +35,17 @@ fn write_f32(p: &std::path::Path, v: &[f32]) {
 
 #[test]
 fn tract_equals_onnxruntime() {
+    parity(false);
+}
+
+/// The int8 QDQ variant: same file in both runtimes (no numpy reference: it is not XFeat's
+/// float forward).
+#[test]
+fn tract_equals_onnxruntime_int8() {
+    parity(true);
+}
+
+fn parity(int8: bool) {
     if !have_ort() {
         return;
     }
@@ -48,8 +59,14 @@ fn tract_equals_onnxruntime() {
         seed: 3,
     };
     cfg.vlad = Some(kprl_models::fit_vlad(&sd, &cfg, &fit).unwrap());
+    if int8 {
+        let frames = synth::training_frames(16, cfg.width, cfg.height, 4);
+        cfg.int8 = Some(kprl_models::calibrate_int8(&sd, &cfg, &frames, "test").unwrap());
+    }
+    let tag = if int8 { "int8" } else { "f32" };
     let model = kprl_models::xfeat::build_xfeat(&sd, &cfg).unwrap();
-    let model_path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("xfeat_parity.onnx");
+    let model_path =
+        std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("xfeat_parity_{tag}.onnx"));
     std::fs::write(&model_path, kprl_models::onnx::encode(&model)).unwrap();
     let (w, h) = (160usize, 120usize);
     let tex = Texture::random(7, 500.0, 900, 22.0);
@@ -75,7 +92,7 @@ fn tract_equals_onnxruntime() {
         .unwrap();
     let input = Tensor::from_shape(&[1, 1, h, w], &gray).unwrap();
     let outs = plan.run(tvec![input.into()]).unwrap();
-    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("ort_parity");
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("ort_parity_{tag}"));
     std::fs::create_dir_all(&dir).unwrap();
     write_f32(&dir.join("input.bin"), &gray);
     let model = plan.model();
@@ -87,15 +104,20 @@ fn tract_equals_onnxruntime() {
             v.as_slice::<f32>().unwrap(),
         );
     }
-    let out = Command::new("python3")
-        .arg(repo_root().join("scripts/ort_parity.py"))
+    let mut cmd = Command::new("python3");
+    cmd.arg(repo_root().join("scripts/ort_parity.py"))
         .arg(&model_path)
         .arg(&dir)
-        .args(["--tol", "1e-3", "--reference-wheel"])
-        .arg(&wheel)
-        .output()
-        .unwrap();
+        // int8: both runtimes quantise the same way, but a float difference of one ulp
+        // before a QuantizeLinear can flip one activation step, and steps propagate; onnxruntime
+        // also fuses DQ-Conv-Relu-Q into integer QLinearConv. So only rough agreement is
+        // asserted there (the int8 accuracy check is the reprojection test).
+        .args(["--tol", if int8 { "5" } else { "1e-3" }]);
+    if !int8 {
+        cmd.arg("--reference-wheel").arg(&wheel);
+    }
+    let out = cmd.output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    println!("{text}{}", String::from_utf8_lossy(&out.stderr));
+    println!("[{tag}]\n{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "ort_parity.py failed:\n{text}");
 }

@@ -13,13 +13,25 @@ fn xfeat_matches_reproject_within_3px() {
     let Some(wheel) = wheel() else { return };
     let sd = state_dict(&wheel);
     let path = build_onnx(&sd, "xfeat_ok");
-    let mut ex = load(&path);
+    reprojection_check("f32", &path);
+}
+
+#[test]
+fn xfeat_int8_matches_reproject_within_3px() {
+    let Some(wheel) = wheel() else { return };
+    let sd = state_dict(&wheel);
+    let path = build_int8_onnx(&sd, "xfeat_int8");
+    reprojection_check("int8", &path);
+}
+
+fn reprojection_check(variant: &str, path: &std::path::Path) {
+    let mut ex = load(path);
     for (i, (name, warp)) in warps().into_iter().enumerate() {
         let (mut good, mut all) = (0, 0);
         for seed in [1, 2, 3] {
             let r = check_pair(&mut ex, seed, &warp);
             println!(
-                "{name}, seed {seed}: {} / {} keypoints, {} matches, {:.1} % within 3 px, median error {:.2} px",
+                "{variant} {name}, seed {seed}: {} / {} keypoints, {} matches, {:.1} % within 3 px, median error {:.2} px",
                 r.keypoints_a,
                 r.keypoints_b,
                 r.matches,
@@ -37,7 +49,7 @@ fn xfeat_matches_reproject_within_3px() {
         }
         let frac = good as f64 / all.max(1) as f64;
         println!(
-            "{name}: {good} / {all} = {:.1} % of matches within 3 px",
+            "{variant} {name}: {good} / {all} = {:.1} % of matches within 3 px",
             100.0 * frac
         );
         assert!(

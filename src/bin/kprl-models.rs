@@ -48,6 +48,9 @@ enum Cmd {
         /// Procedural textured images the VLAD centroids are fitted on.
         #[arg(long, default_value_t = 64)]
         vlad_images: usize,
+        /// Procedural images to calibrate the int8 variant (xfeat_int8.onnx) on; 0: none.
+        #[arg(long, default_value_t = 32)]
+        int8_images: usize,
     },
     /// Loads an extractor file through the runtime and times `extract` on a textured frame.
     Bench {
@@ -74,6 +77,7 @@ fn try_main() -> Result<()> {
             height,
             vlad_k,
             vlad_images,
+            int8_images,
         } => {
             if !wheel.exists() {
                 anyhow::bail!(
@@ -84,22 +88,29 @@ fn try_main() -> Result<()> {
             let cfg = models::xfeat::XFeatConfig {
                 width,
                 height,
-                vlad: None,
+                ..Default::default()
             };
-            let vlad = models::VladFit {
-                k: vlad_k,
-                images: vlad_images,
-                seed: 1,
+            let opts = models::BuildOptions {
+                vlad: models::VladFit {
+                    k: vlad_k,
+                    images: vlad_images,
+                    seed: 1,
+                },
+                int8_images,
             };
-            let b = models::build_xfeat_files(&wheel, &out, &cfg, &vlad)
+            let built = models::build_xfeat_files(&wheel, &out, &cfg, &opts)
                 .with_context(|| format!("converting {}", wheel.display()))?;
-            println!(
-                "wrote {} ({} bytes, {width}x{height} gray, global dim {}) and {}",
-                b.onnx.display(),
-                b.onnx_bytes,
-                b.global_dim,
-                b.license.display()
-            );
+            for b in &built {
+                println!(
+                    "wrote {} ({} bytes, {width}x{height} gray, global dim {})",
+                    b.onnx.display(),
+                    b.onnx_bytes,
+                    b.global_dim
+                );
+            }
+            if let Some(b) = built.first() {
+                println!("wrote {}", b.license.display());
+            }
         }
         Cmd::Bench { onnx, iters } => bench(&onnx, iters)?,
     }

@@ -144,3 +144,14 @@ pub fn warps() -> Vec<(&'static str, Homography)> {
         ("rot 6 deg, scale 1.06, perspective", persp),
     ]
 }
+
+/// Writes the int8 QDQ variant (calibrated on 32 procedural frames) as `<name>.onnx`.
+pub fn build_int8_onnx(sd: &StateDict, name: &str) -> PathBuf {
+    let mut cfg = XFeatConfig::default();
+    let frames = synth::training_frames(32, cfg.width, cfg.height, 2);
+    cfg.int8 = Some(kprl_models::calibrate_int8(sd, &cfg, &frames, "test frames").unwrap());
+    let model = xfeat::build_xfeat(sd, &cfg).expect("building the int8 graph");
+    let p = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("{name}.onnx"));
+    std::fs::write(&p, kprl_models::onnx::encode(&model)).unwrap();
+    p
+}
