@@ -713,9 +713,10 @@ mod tests {
         let mut pp = PostProcess::new(16, 16, 4, OnnxExtractorConfig::default()).unwrap();
         let n = 4;
         let mut logits = vec![0.0f32; 65 * n];
-        // Cell 0: pixel (ky 3, kx 5) strong; cell 3: pixel (ky 1, kx 2); cells 1, 2: dustbin.
+        // Cell 0: pixel (ky 3, kx 5) strong; cell 3: pixel (ky 1, kx 2) weaker; cells 1, 2:
+        // dustbin.
         logits[(3 * 8 + 5) * n] = 10.0;
-        logits[(8 + 2) * n + 3] = 9.0;
+        logits[(8 + 2) * n + 3] = 3.0; // p = e^3 / (e^3 + 64) ~ 0.24
         logits[64 * n + 1] = 20.0;
         logits[64 * n + 2] = 20.0;
         let heat = vec![1.0f32; n];
