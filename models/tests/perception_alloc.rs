@@ -79,10 +79,13 @@ fn post_processing_and_matching_do_not_allocate() {
     step(&mut pp, &mut a, &mut b, &mut m); // warm-up
     assert_eq!(a.keypoints.len(), 48);
     let before = allocs();
+    let t0 = std::time::Instant::now();
     for _ in 0..1000 {
         step(&mut pp, &mut a, &mut b, &mut m);
     }
+    let dt = t0.elapsed().as_secs_f64() * 1e3 / 1000.0;
     let allocs = allocs() - before;
+    println!("post-process x2 + match: {dt:.3} ms per step (random outputs, many peaks)");
     assert_eq!(
         allocs, 0,
         "{allocs} allocations in 1000 post-process + match steps"
