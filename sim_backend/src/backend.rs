@@ -97,10 +97,20 @@ struct World {
 
 impl World {
     fn step(&mut self, scene: &Scene, action: Action) -> MotionReport {
-        let (tx, ty, dyaw) = match &self.noise {
+        let (tx, ty, dyaw) = self.sample_motion(action);
+        self.apply(scene, tx, ty, dyaw)
+    }
+
+    /// The noisy (or nominal) relative motion of `action`: (tx, ty, dyaw).
+    fn sample_motion(&mut self, action: Action) -> (f64, f64, f64) {
+        match &self.noise {
             Some(m) => ans_to_relative(m.sample(action, &mut self.rng)),
             None => nominal_relative(action),
-        };
+        }
+    }
+
+    /// Moves by (tx, ty, dyaw) in the robot frame with collision, and does the bookkeeping.
+    fn apply(&mut self, scene: &Scene, tx: f64, ty: f64, dyaw: f64) -> MotionReport {
         let r = apply_motion(scene, self.pose, tx, ty, dyaw);
         let yaw_rad = wrap_angle(r.pose.yaw - self.pose.yaw);
         self.pose = r.pose;
@@ -121,7 +131,9 @@ impl World {
 
 type SharedClock = Arc<dyn Clock + Send + Sync>;
 
-/// The simulator: one scene, one agent; hands out camera and base handles.
+/// The simulator: one scene, one agent; hands out camera and base handles. Clones share
+/// the same world.
+#[derive(Clone)]
 pub struct SimBackend {
     scene: Arc<Scene>,
     world: Arc<Mutex<World>>,
@@ -330,6 +342,24 @@ impl SimBackend {
     /// Executes one action immediately, bypassing the HAL timing (for training loops).
     pub fn step(&self, action: Action) -> MotionReport {
         lock(&self.world).step(&self.scene, action)
+    }
+
+    /// Executes `action` whose nominal part an external drive carried out (the `--via-can`
+    /// path: simulated ODrive wheels behind the real CAN protocol code). `forward_m` and
+    /// `yaw_rad` are the body motion the wheels produced. The actuation noise keeps its
+    /// meaning — what the floor adds to a commanded motion — so the applied motion is
+    /// `measured + (noise sample - nominal)` (just `measured` without noise). The noise
+    /// stream is the same as [`SimBackend::step`]'s, so both paths see the same noise.
+    pub fn step_measured(&self, action: Action, forward_m: f64, yaw_rad: f64) -> MotionReport {
+        let mut w = lock(&self.world);
+        let (sx, sy, syaw) = w.sample_motion(action);
+        let (nx, ny, nyaw) = nominal_relative(action);
+        w.apply(
+            &self.scene,
+            forward_m + sx - nx,
+            sy - ny,
+            wrap_angle(yaw_rad + syaw - nyaw),
+        )
     }
 
     /// Geodesic distance from the agent to the goal (metres; infinity without an episode).

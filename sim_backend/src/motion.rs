@@ -49,6 +49,7 @@ pub struct Component {
 }
 
 /// Cholesky factor of a symmetric positive-definite 3x3 matrix (row-major).
+#[allow(clippy::needless_range_loop)] // index form mirrors the textbook recurrence
 pub fn cholesky3(c: [[f64; 3]; 3]) -> [[f64; 3]; 3] {
     let mut l = [[0.0; 3]; 3];
     for i in 0..3 {

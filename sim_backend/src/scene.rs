@@ -409,8 +409,8 @@ impl Scene {
         }
         while let Some(r) = pending.pop() {
             let big = r.w().max(r.h());
-            let can_x = r.w() >= 2 * p.min_room + 1;
-            let can_y = r.h() >= 2 * p.min_room + 1;
+            let can_x = r.w() > 2 * p.min_room;
+            let can_y = r.h() > 2 * p.min_room;
             let want = big > 58 || (big > 44 && rng.chance(0.6));
             if !(can_x || can_y) || !want {
                 leaves.push((r, false));
