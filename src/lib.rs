@@ -2,5 +2,7 @@
 //! in the config, and the run summary. Binaries stay thin; libraries stay free of CLI code.
 
 pub mod exit;
+pub mod robot_io;
 pub mod summary;
+pub mod via_can;
 pub mod wiring;

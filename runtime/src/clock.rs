@@ -78,6 +78,43 @@ impl Clock for SimClock {
     }
 }
 
+/// Real time that skips its waits: `now()` is monotonic time plus all the time skipped by
+/// `sleep_until`, which returns at once. Work (perception, policy) costs its real duration,
+/// waits (the latency deadline, simulated motions) cost nothing. For simulated backends whose
+/// motions take simulated time (`--via-can`): stage latencies stay real, runs stay fast.
+#[derive(Clone, Debug)]
+pub struct FastForwardClock {
+    real: MonotonicClock,
+    skipped: Arc<AtomicU64>,
+}
+
+impl FastForwardClock {
+    pub fn new() -> Self {
+        FastForwardClock {
+            real: MonotonicClock::new(),
+            skipped: Arc::new(AtomicU64::new(0)),
+        }
+    }
+}
+
+impl Default for FastForwardClock {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Clock for FastForwardClock {
+    fn now(&self) -> Instant {
+        Instant(self.real.now().0 + self.skipped.load(Ordering::SeqCst))
+    }
+    fn sleep_until(&self, t: Instant, _spin: Duration) {
+        let now = self.now();
+        if t > now {
+            self.skipped.fetch_add(t.0 - now.0, Ordering::SeqCst);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -96,6 +133,19 @@ mod tests {
         );
         b.sleep_until(Instant(9_000_000), Duration::ZERO);
         assert_eq!(a.now(), Instant(9_000_000));
+    }
+
+    #[test]
+    fn fast_forward_sleep_jumps_without_waiting() {
+        let c = FastForwardClock::new();
+        let wall = std::time::Instant::now();
+        let t = c.now() + Duration::from_secs(3600);
+        c.sleep_until(t, Duration::ZERO);
+        assert!(c.now() >= t);
+        assert!(
+            wall.elapsed() < Duration::from_secs(60),
+            "must not really sleep an hour"
+        );
     }
 
     #[test]

@@ -12,6 +12,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+mod robot;
 mod sim;
 
 /// Run the KeypointRL image-goal navigation loop: capture, extract keypoints, match against
@@ -63,6 +64,11 @@ struct Args {
     /// instead of the simulator's success oracle, as a robot must.
     #[arg(long)]
     self_stop: bool,
+
+    /// Simulator: drive the simulated wheels through the real CAN stack (ODrive CAN Simple
+    /// on an in-process bus with simulated ODrive nodes) instead of moving the robot directly.
+    #[arg(long)]
+    via_can: bool,
 
     /// Print the effective configuration (file + defaults + flags) as TOML and exit.
     #[arg(long)]
@@ -121,7 +127,7 @@ fn try_main(args: Args) -> Result<(), Failure> {
 
     let (summary, fault) = match args.backend.as_str() {
         "sim" => sim::run(&args, &cfg, loop_cfg, stop)?,
-        iface => return run_robot(iface, &args, &cfg),
+        iface => robot::run(iface, &args, &cfg, loop_cfg, stop)?,
     };
     print!("{}", summary.text());
     if let Some(path) = &args.json {
@@ -181,20 +187,6 @@ fn effective_config(args: &Args) -> anyhow::Result<Config> {
     Ok(cfg)
 }
 
-/// A robot on a SocketCAN interface: check the interface before touching anything else.
-fn run_robot(iface: &str, args: &Args, _cfg: &Config) -> Result<(), Failure> {
-    check_can_interface(iface).map_err(Failure::hardware)?;
-    if args.goal.is_none() {
-        return Err(Failure::config(anyhow::anyhow!(
-            "--backend {iface} needs --goal <IMAGE>: a photo taken from where the robot should end up"
-        )));
-    }
-    Err(Failure::hardware(anyhow::anyhow!(
-        "{iface}: the CAN drive base and V4L2 camera drivers are not part of this build yet \
-         (see the drivers issue); use --backend sim"
-    )))
-}
-
 /// Fails with instructions when `iface` is not a network interface on this machine.
 fn check_can_interface(iface: &str) -> anyhow::Result<()> {
     if iface.is_empty() || iface.len() > 15 || iface.contains(['/', ' ', '.']) {
@@ -209,7 +201,7 @@ fn check_can_interface(iface: &str) -> anyhow::Result<()> {
             "CAN interface {iface} not found ({} does not exist). Bring it up first, e.g.\n  \
              sudo ip link set {iface} type can bitrate 500000 restart-ms 100\n  \
              sudo ip link set {iface} txqueuelen 1000 up\n\
-             (deploy/can-up.sh does this), or run without hardware: --backend sim",
+             or run without hardware: --backend sim",
             sys.display()
         );
     }

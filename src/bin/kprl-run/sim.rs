@@ -3,11 +3,14 @@
 use crate::{faulted, summary_for, Args};
 use anyhow::Context as _;
 use kprl::exit::Failure;
+use kprl::robot_io::odrive_config;
 use kprl::summary::{EpisodeResult, RunSummary};
+use kprl::via_can::ViaCanBase;
 use kprl::wiring;
-use runtime::clock::MonotonicClock;
+use runtime::clock::{FastForwardClock, MonotonicClock};
 use runtime::config::Config;
 use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, MatchCountArrival, StepRecord};
+use runtime::hal::{Clock, DriveBase};
 use runtime::msg::Frame;
 use sim_backend::episode::sample_episodes_in_scene;
 use sim_backend::scene::DEFAULT_SCENE_SEED;
@@ -63,6 +66,39 @@ pub fn run(
     loop_cfg: LoopConfig,
     stop: Arc<AtomicBool>,
 ) -> Result<(RunSummary, Option<Failure>), Failure> {
+    if args.via_can {
+        // Motions over CAN take simulated wheel time; skip the waits, keep work real-time.
+        run_with(args, cfg, loop_cfg, stop, FastForwardClock::new())
+    } else {
+        // Real time: the per-stage latencies are what this machine spends. Motions complete
+        // at once (motion_duration 0), so a run is as fast as perception, policy and L allow.
+        run_with(args, cfg, loop_cfg, stop, MonotonicClock::new())
+    }
+}
+
+/// The drive base for one simulator: direct, or through the CAN stack.
+fn make_base<K: Clock>(
+    args: &Args,
+    cfg: &Config,
+    sim: &SimBackend,
+    clock: &K,
+) -> Result<Box<dyn DriveBase>, Failure> {
+    if args.via_can {
+        let base = ViaCanBase::start(sim.clone(), odrive_config(cfg), clock.now())
+            .map_err(Failure::hardware)?;
+        Ok(Box::new(base))
+    } else {
+        Ok(Box::new(sim.base()))
+    }
+}
+
+fn run_with<K: Clock + Clone + Send + Sync + 'static>(
+    args: &Args,
+    cfg: &Config,
+    loop_cfg: LoopConfig,
+    stop: Arc<AtomicBool>,
+    clock: K,
+) -> Result<(RunSummary, Option<Failure>), Failure> {
     if args.goal.is_some() {
         return Err(Failure::config(anyhow::anyhow!(
             "--goal is for robot backends; the simulator renders each episode's goal image \
@@ -75,9 +111,6 @@ pub fn run(
     let (width, height) = extractor.input_size();
     let (eps, world) = episodes(args).map_err(Failure::config)?;
 
-    // Real time: the per-stage latencies are what this machine spends. Motions complete at
-    // once (motion_duration 0), so a sim run is as fast as perception and policy allow.
-    let clock = MonotonicClock::new();
     let sim_cfg = SimConfig {
         width,
         height,
@@ -90,9 +123,10 @@ pub fn run(
         sim_cfg.clone(),
         Arc::new(clock.clone()),
     );
+    let base = make_base(args, cfg, &sim, &clock)?;
     let mut lp = ControlLoop::new(
         sim.camera(),
-        sim.base(),
+        base,
         clock.clone(),
         extractor,
         policy,
@@ -116,7 +150,7 @@ pub fn run(
                 Arc::new(clock.clone()),
             );
             lp.camera = sim.camera();
-            lp.base = sim.base();
+            lp.base = make_base(args, cfg, &sim, &lp.clock)?;
         }
         sim.set_episode(ep).map_err(Failure::config)?;
         sim.render_goal(&mut goal).map_err(Failure::config)?;
@@ -149,6 +183,13 @@ pub fn run(
             }
         }
     }
-    let summary = summary_for("sim", &world, &ext_name, &pol_name, cfg, results, &lp.stats);
+    let backend = if args.via_can {
+        "sim via CAN (in-process bus, simulated ODrive nodes)"
+    } else {
+        "sim"
+    };
+    let summary = summary_for(
+        backend, &world, &ext_name, &pol_name, cfg, results, &lp.stats,
+    );
     Ok((summary, fault))
 }

@@ -1,0 +1,144 @@
+//! `--backend <can-interface>`: a real robot — ODrive axes on SocketCAN, a V4L2 camera.
+
+use crate::{check_can_interface, faulted, summary_for, Args};
+use anyhow::anyhow;
+use kprl::exit::Failure;
+use kprl::robot_io::{load_goal_image, odrive_config};
+use kprl::summary::{EpisodeResult, RunSummary};
+use kprl::wiring;
+use runtime::clock::MonotonicClock;
+use runtime::config::Config;
+use runtime::control::{ControlLoop, LoopConfig, MatchCountArrival};
+use runtime::hal::Clock;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+pub fn run(
+    iface: &str,
+    args: &Args,
+    cfg: &Config,
+    loop_cfg: LoopConfig,
+    stop: Arc<AtomicBool>,
+) -> Result<(RunSummary, Option<Failure>), Failure> {
+    check_can_interface(iface).map_err(Failure::hardware)?;
+    let goal_path = args.goal.as_ref().ok_or_else(|| {
+        Failure::config(anyhow!(
+            "--backend {iface} needs --goal <IMAGE>: a photo taken from where the robot should end up"
+        ))
+    })?;
+    if args.episode_file.is_some() {
+        return Err(Failure::config(anyhow!(
+            "--episode-file is for the simulator; a robot's episode is its --goal photo"
+        )));
+    }
+    let extractor = wiring::build_extractor(cfg).map_err(Failure::config)?;
+    let policy = wiring::build_policy(cfg).map_err(Failure::config)?;
+    let (ext_name, pol_name) = (extractor.name().to_string(), policy.name().to_string());
+    let (w, h) = extractor.input_size();
+    let goal = load_goal_image(goal_path, w, h).map_err(Failure::config)?;
+    let clock = MonotonicClock::new();
+
+    // Camera first: if it is missing, nothing has been sent to the drives yet.
+    let camera = open_camera(cfg, w, h, clock.clone())?;
+    let bus = drivers::socketcan_bus::SocketCanBus::open(iface, clock.clone())
+        .map_err(Failure::hardware)?;
+    let mut base =
+        drivers::odrive::OdriveBase::new(bus, odrive_config(cfg)).map_err(Failure::config)?;
+    start_base(&mut base, &clock).map_err(|e| {
+        let _ = base.shutdown();
+        Failure::hardware(anyhow!("{iface}: drive start-up failed: {e}; check node ids {} and {}, power and bus termination", cfg.can.left_node_id, cfg.can.right_node_id))
+    })?;
+    eprintln!("kprl-run: running on {iface}; Ctrl-C stops the base and exits");
+    let mut lp = ControlLoop::new(camera, base, clock, extractor, policy, loop_cfg, stop)
+        .map_err(Failure::config)?;
+    let mut results = Vec::new();
+    let mut fault = None;
+    for index in 0..args.episodes {
+        let mut arrival = MatchCountArrival {
+            min_matches: cfg.control.arrival_min_matches as usize,
+        };
+        match lp.run_episode(&goal, &mut arrival) {
+            Ok(r) => results.push(EpisodeResult {
+                index,
+                steps: r.steps,
+                arrived: r.arrived,
+                path_length_m: r.path_length_m,
+                collisions: r.collisions,
+                ..Default::default()
+            }),
+            Err(e) => {
+                results.push(faulted(index, &e));
+                fault = Some(Failure::from(e));
+                break;
+            }
+        }
+    }
+    // Leave the axes disarmed (IDLE) whatever happened.
+    if let Err(e) = lp.base.shutdown() {
+        eprintln!("kprl-run: warning: {iface}: shutting the drives down to IDLE failed: {e}");
+    }
+    let summary = summary_for(
+        iface, "robot", &ext_name, &pol_name, cfg, results, &lp.stats,
+    );
+    Ok((summary, fault))
+}
+
+/// Sends the start-up sequence and services the bus until both axes are in closed loop.
+fn start_base<B: drivers::CanBus>(
+    base: &mut drivers::odrive::OdriveBase<B>,
+    clock: &MonotonicClock,
+) -> Result<(), runtime::HalError> {
+    base.start(clock.now())?;
+    let period = base.config().command_period;
+    loop {
+        clock.sleep_until(clock.now() + period, core::time::Duration::ZERO);
+        base.service(clock.now())?;
+        if base.is_ready() {
+            return Ok(());
+        }
+    }
+}
+
+#[cfg(all(target_os = "linux", feature = "v4l2"))]
+fn open_camera(
+    cfg: &Config,
+    w: u32,
+    h: u32,
+    clock: MonotonicClock,
+) -> Result<impl runtime::hal::Camera, Failure> {
+    use drivers::camera::convert::PixelFormat;
+    use drivers::camera::{v4l_source::V4lSource, CameraConfig, ThreadedCamera};
+    let c = &cfg.camera;
+    let src = V4lSource::open(
+        &c.device,
+        c.width as u32,
+        c.height as u32,
+        PixelFormat::Mjpeg,
+        4,
+        clock,
+    )
+    .map_err(Failure::hardware)?;
+    ThreadedCamera::start(
+        src,
+        CameraConfig {
+            width: w,
+            height: h,
+            frame_timeout: core::time::Duration::from_millis(c.timeout_ms as u64),
+        },
+    )
+    .map_err(|e| Failure::hardware(anyhow!("{}: starting the capture thread: {e}", c.device)))
+}
+
+#[cfg(not(all(target_os = "linux", feature = "v4l2")))]
+fn open_camera(
+    cfg: &Config,
+    _w: u32,
+    _h: u32,
+    _clock: MonotonicClock,
+) -> Result<drivers::camera::ThreadedCamera, Failure> {
+    Err(Failure::hardware(anyhow!(
+        "camera {}: this kprl-run was built without V4L2 support; rebuild with \
+         `cargo build --release --features v4l2` (needs libclang-14-dev for bindgen)",
+        cfg.camera.device
+    )))
+}

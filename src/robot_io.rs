@@ -1,0 +1,141 @@
+//! Config → driver settings, and goal-image loading, shared by the robot and `--via-can`
+//! paths of `kprl-run`.
+
+use anyhow::{bail, Context as _, Result};
+use core::time::Duration;
+use drivers::camera::convert::{crop_resize_rgb, mjpeg_to_rgb};
+use drivers::odrive::{DriveGeometry, OdriveConfig, ProtocolVersion};
+use runtime::config::{Config, OdriveProtocol};
+use runtime::msg::Frame;
+use std::path::Path;
+
+/// ODrive drive-base settings from the `[robot]` and `[can]` tables.
+pub fn odrive_config(cfg: &Config) -> OdriveConfig {
+    let (r, c) = (&cfg.robot, &cfg.can);
+    OdriveConfig {
+        left_node: c.left_node_id as u8,
+        right_node: c.right_node_id as u8,
+        geometry: DriveGeometry {
+            wheel_radius_m: r.wheel_radius_m,
+            track_width_m: r.track_width_m,
+            invert_left: false,
+            invert_right: c.right_inverted,
+        },
+        max_wheel_speed_mps: r.max_wheel_speed_mps,
+        protocol: match c.protocol {
+            OdriveProtocol::V06 => ProtocolVersion::V0_6,
+            OdriveProtocol::V05 => ProtocolVersion::V0_5,
+        },
+        command_period: Duration::from_secs_f64(1.0 / c.command_rate_hz as f64),
+        heartbeat_timeout: Duration::from_millis(c.heartbeat_timeout_ms as u64),
+        ..OdriveConfig::default()
+    }
+}
+
+/// Loads a goal photo (PNG or JPEG), centre-crops it to the model's aspect ratio and resizes
+/// it to `width x height` RGB8 — the same conversion the camera path applies.
+pub fn load_goal_image(path: &Path, width: u32, height: u32) -> Result<Frame> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading goal image {}", path.display()))?;
+    let (rgb, w, h) = if bytes.starts_with(b"\x89PNG") {
+        decode_png(&bytes).with_context(|| format!("decoding PNG goal image {}", path.display()))?
+    } else if bytes.starts_with(&[0xFF, 0xD8]) {
+        let (w, h) = jpeg_size(&bytes)
+            .with_context(|| format!("{}: cannot read JPEG dimensions", path.display()))?;
+        let mut rgb = vec![0; w as usize * h as usize * 3];
+        mjpeg_to_rgb(&bytes, w, h, &mut rgb)
+            .map_err(|e| anyhow::anyhow!("decoding JPEG goal image {}: {e}", path.display()))?;
+        (rgb, w, h)
+    } else {
+        bail!(
+            "{}: not a PNG or JPEG file; give the goal photo as .png or .jpg",
+            path.display()
+        );
+    };
+    let mut frame = Frame::new(width, height);
+    crop_resize_rgb(&rgb, w, h, &mut frame.rgb, width, height);
+    Ok(frame)
+}
+
+fn decode_png(bytes: &[u8]) -> Result<(Vec<u8>, u32, u32)> {
+    let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
+    dec.set_transformations(png::Transformations::normalize_to_color8());
+    let mut reader = dec.read_info()?;
+    let mut buf = vec![0; reader.output_buffer_size().context("PNG too large")?];
+    let info = reader.next_frame(&mut buf)?;
+    let (w, h) = (info.width, info.height);
+    let px = (w * h) as usize;
+    let rgb = match info.color_type {
+        png::ColorType::Rgb => buf[..px * 3].to_vec(),
+        png::ColorType::Rgba => buf[..px * 4]
+            .chunks_exact(4)
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect(),
+        png::ColorType::Grayscale => buf[..px].iter().flat_map(|&g| [g, g, g]).collect(),
+        png::ColorType::GrayscaleAlpha => buf[..px * 2]
+            .chunks_exact(2)
+            .flat_map(|p| [p[0], p[0], p[0]])
+            .collect(),
+        png::ColorType::Indexed => bail!("indexed PNG was not expanded"),
+    };
+    Ok((rgb, w, h))
+}
+
+/// Width and height from a JPEG's SOFn marker.
+fn jpeg_size(b: &[u8]) -> Option<(u32, u32)> {
+    let mut i = 2;
+    while i + 9 < b.len() {
+        if b[i] != 0xFF {
+            i += 1;
+            continue;
+        }
+        let marker = b[i + 1];
+        let len = u16::from_be_bytes([b[i + 2], b[i + 3]]) as usize;
+        if matches!(marker, 0xC0..=0xCF) && !matches!(marker, 0xC4 | 0xC8 | 0xCC) {
+            let h = u16::from_be_bytes([b[i + 5], b[i + 6]]) as u32;
+            let w = u16::from_be_bytes([b[i + 7], b[i + 8]]) as u32;
+            return (w > 0 && h > 0).then_some((w, h));
+        }
+        i += 2 + len;
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png_goal_is_loaded_and_resized() {
+        let dir = std::env::temp_dir().join(format!("kprl-goal-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("goal.png");
+        // 64x32 image: left half red, right half blue.
+        let (w, h) = (64u32, 32u32);
+        let mut data = Vec::new();
+        for _y in 0..h {
+            for x in 0..w {
+                data.extend_from_slice(if x < w / 2 {
+                    &[255, 0, 0]
+                } else {
+                    &[0, 0, 255]
+                });
+            }
+        }
+        {
+            let f = std::fs::File::create(&p).unwrap();
+            let mut enc = png::Encoder::new(f, w, h);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            enc.write_header().unwrap().write_image_data(&data).unwrap();
+        }
+        let f = load_goal_image(&p, 16, 12).unwrap();
+        assert_eq!((f.width, f.height), (16, 12));
+        assert_eq!(&f.rgb[..3], &[255, 0, 0]);
+        let last = f.rgb.len() - 3;
+        assert_eq!(&f.rgb[last..], &[0, 0, 255]);
+        std::fs::write(dir.join("x.txt"), b"hello").unwrap();
+        let e = load_goal_image(&dir.join("x.txt"), 16, 12).unwrap_err();
+        assert!(e.to_string().contains("not a PNG or JPEG"), "{e}");
+    }
+}
