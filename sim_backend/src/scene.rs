@@ -224,7 +224,11 @@ const MIN_ROOM: i32 = 24;
 
 impl Scene {
     /// Generates the apartment for `seed` (deterministic: the same seed gives the same scene).
+    /// [`DEFAULT_SCENE_SEED`] gives [`Scene::default_scene`], so a seed always names one scene.
     pub fn generate(seed: u64) -> Scene {
+        if seed == DEFAULT_SCENE_SEED {
+            return Self::default_scene();
+        }
         Self::generate_with(
             seed,
             GenParams {
@@ -249,13 +253,9 @@ impl Scene {
         )
     }
 
-    /// Scene for a seed as the CLI names it: [`DEFAULT_SCENE_SEED`] gives [`Scene::default_scene`].
+    /// Same as [`Scene::generate`] (kept for callers that name scenes by CLI seed).
     pub fn from_seed(seed: u64) -> Scene {
-        if seed == DEFAULT_SCENE_SEED {
-            Self::default_scene()
-        } else {
-            Self::generate(seed)
-        }
+        Self::generate(seed)
     }
 
     pub fn width_m(&self) -> f32 {
@@ -1051,6 +1051,11 @@ mod tests {
         }
         let d = Scene::default_scene();
         assert!(d.rooms.len() >= 2 && d.nav.is_connected());
+        assert_eq!(
+            Scene::generate(DEFAULT_SCENE_SEED).cells,
+            d.cells,
+            "seed 0 names the default scene"
+        );
     }
 
     #[test]
