@@ -1,8 +1,8 @@
 //! Builds the extractor and policy a config names.
 
 use anyhow::{bail, Context as _, Result};
-use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::config::Config;
+use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
 use runtime::policy::Policy;
