@@ -158,3 +158,21 @@ fn ctrl_c_stops_the_base_and_exits_130() {
         "{so}"
     );
 }
+
+#[test]
+fn camera_flag_overrides_the_config_and_list_cameras_explains_the_build() {
+    let o = kprl_run(&["--camera", "/dev/video7", "--print-config"]);
+    assert!(o.status.success());
+    assert!(
+        stdout(&o).contains("device = \"/dev/video7\""),
+        "{}",
+        stdout(&o)
+    );
+    let o = kprl_run(&["--list-cameras"]);
+    if cfg!(feature = "v4l2") {
+        assert!(o.status.success(), "{}", stderr(&o));
+    } else {
+        assert_eq!(o.status.code(), Some(3));
+        assert!(stderr(&o).contains("--features v4l2"), "{}", stderr(&o));
+    }
+}

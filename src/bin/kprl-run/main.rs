@@ -70,6 +70,15 @@ struct Args {
     #[arg(long)]
     via_can: bool,
 
+    /// V4L2 camera device for a robot backend (overrides camera.device), e.g. /dev/video2.
+    #[arg(long, value_name = "DEVICE")]
+    camera: Option<String>,
+
+    /// List V4L2 cameras with their formats and frame sizes, and exit (needs a build with
+    /// `--features v4l2`).
+    #[arg(long)]
+    list_cameras: bool,
+
     /// Print the effective configuration (file + defaults + flags) as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -104,6 +113,9 @@ fn main() {
 
 fn try_main(args: Args) -> Result<(), Failure> {
     let cfg = effective_config(&args).map_err(Failure::config)?;
+    if args.list_cameras {
+        return list_cameras();
+    }
     if args.print_config {
         print!("{}", cfg.to_toml());
         return Ok(());
@@ -149,6 +161,9 @@ fn effective_config(args: &Args) -> anyhow::Result<Config> {
         Some(path) => Config::from_file(path)?,
         None => Config::default(),
     };
+    if let Some(v) = &args.camera {
+        cfg.camera.device = v.clone();
+    }
     if let Some(v) = args.latency_ms {
         cfg.control.latency_ms = v;
     }
@@ -185,6 +200,30 @@ fn effective_config(args: &Args) -> anyhow::Result<Config> {
         anyhow::anyhow!("invalid configuration: {}", problems.join("; "))
     })?;
     Ok(cfg)
+}
+
+#[cfg(all(target_os = "linux", feature = "v4l2"))]
+fn list_cameras() -> Result<(), Failure> {
+    let cams = drivers::camera::v4l_source::list_cameras();
+    if cams.is_empty() {
+        println!("no V4L2 cameras found (/dev/video*)");
+    }
+    for c in cams {
+        println!("{}  {}", c.path, c.name);
+        for (fourcc, sizes) in c.formats {
+            let sizes: Vec<String> = sizes.iter().map(|(w, h)| format!("{w}x{h}")).collect();
+            println!("    {fourcc}: {}", sizes.join(" "));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(not(all(target_os = "linux", feature = "v4l2")))]
+fn list_cameras() -> Result<(), Failure> {
+    Err(Failure::hardware(anyhow::anyhow!(
+        "--list-cameras: this kprl-run was built without V4L2 support; rebuild with \
+         `cargo build --release --features v4l2` (needs libclang-14-dev for bindgen)"
+    )))
 }
 
 /// Fails with instructions when `iface` is not a network interface on this machine.
