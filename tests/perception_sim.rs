@@ -488,9 +488,10 @@ fn reprojection_on_sim_renders() {
     );
     assert!(f >= 50.0, "f32: {f:.1} % of matches within 3 px (< 50 %)");
     assert!(q >= 50.0, "int8: {q:.1} % of matches within 3 px (< 50 %)");
-    // Negative control: with one conv layer zeroed the check must fail, far below f32.
+    // Negative control: with one conv layer zeroed the check must fail (< 80 %), and far
+    // below f32 (< 25 %).
     assert!(
-        z < 80.0 && z < 25.0,
+        z < 25.0,
         "{ZEROED_LAYER} zeroed and still {z:.1} % within 3 px: the check has no power"
     );
 }
