@@ -1,8 +1,11 @@
 //! Wiring shared by the kprl binaries: exit codes, building the extractor and policy named
 //! in the config, and the run summary. Binaries stay thin; libraries stay free of CLI code.
 
+pub mod eval;
 pub mod exit;
 pub mod robot_io;
 pub mod summary;
+pub mod train_plot;
 pub mod via_can;
 pub mod wiring;
+pub mod xfeat_files;

@@ -80,14 +80,7 @@ fn model_files() -> Option<&'static ModelFiles> {
                 height: H,
                 ..Default::default()
             };
-            let opts = models::BuildOptions {
-                vlad: models::VladFit {
-                    k: 32,
-                    images: 64,
-                    seed: 1,
-                },
-                int8_images: 32,
-            };
+            let opts = kprl::xfeat_files::default_build_options(W, H);
             let built =
                 models::build_xfeat_files(&wheel, &out, &cfg, &opts).expect("build_xfeat_files");
             assert_eq!(built.len(), 2, "expected the f32 and the int8 file");

@@ -58,7 +58,7 @@ fn parity(int8: bool) {
         images: 16,
         seed: 3,
     };
-    cfg.vlad = Some(kprl_models::fit_vlad(&sd, &cfg, &fit).unwrap());
+    cfg.vlad = Some(kprl_models::fit_vlad(&sd, &cfg, &fit, None).unwrap());
     if int8 {
         let frames = synth::training_frames(16, cfg.width, cfg.height, 4);
         cfg.int8 = Some(kprl_models::calibrate_int8(&sd, &cfg, &frames, "test").unwrap());

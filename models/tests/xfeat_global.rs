@@ -20,7 +20,7 @@ fn vlad_global_descriptor_recognises_places() {
         images: 48,
         seed: 1,
     };
-    cfg.vlad = Some(fit_vlad(&sd, &cfg, &fit).unwrap());
+    cfg.vlad = Some(fit_vlad(&sd, &cfg, &fit, None).unwrap());
     let model = build_xfeat(&sd, &cfg).unwrap();
     let path = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("xfeat_vlad.onnx");
     std::fs::write(&path, onnx::encode(&model)).unwrap();

@@ -19,9 +19,11 @@ pub mod features;
 pub mod hal;
 pub mod msg;
 pub mod onnx_extractor;
+pub mod onnx_policy;
 pub mod perception;
 pub mod placeholder;
 pub mod policy;
+pub mod policy_arch;
 pub mod stats;
 
 pub use hal::{Camera, Clock, DriveBase, HalError};

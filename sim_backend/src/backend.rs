@@ -164,6 +164,23 @@ impl SimBackend {
         cfg: SimConfig,
         clock: Arc<dyn Clock + Send + Sync>,
     ) -> SimBackend {
+        Self::with_shared_scene_and_clock(Arc::new(scene), cfg, clock)
+    }
+
+    /// A simulator on a fresh [`SimClock`] over a scene shared with other simulators (the
+    /// trainer runs many robots in the same scenes).
+    pub fn from_shared_scene(scene: Arc<Scene>, cfg: SimConfig) -> SimBackend {
+        let clock = SimClock::new();
+        let mut b = Self::with_shared_scene_and_clock(scene, cfg, Arc::new(clock.clone()));
+        b.sim_clock = Some(clock);
+        b
+    }
+
+    fn with_shared_scene_and_clock(
+        scene: Arc<Scene>,
+        cfg: SimConfig,
+        clock: Arc<dyn Clock + Send + Sync>,
+    ) -> SimBackend {
         let start = scene
             .nav
             .navigable_cells()
@@ -185,7 +202,7 @@ impl SimBackend {
         };
         SimBackend {
             renderer: Arc::new(Renderer::new(cfg.width, cfg.height)),
-            scene: Arc::new(scene),
+            scene,
             world: Arc::new(Mutex::new(world)),
             clock,
             sim_clock: None,

@@ -45,12 +45,15 @@ enum Cmd {
         /// Centroids of the NetVLAD-style global head (output `global`, K x 64 dims); 0: none.
         #[arg(long, default_value_t = 32)]
         vlad_k: usize,
-        /// Procedural textured images the VLAD centroids are fitted on.
-        #[arg(long, default_value_t = 64)]
+        /// Training-scene renders the VLAD centroids are fitted on.
+        #[arg(long, default_value_t = kprl::xfeat_files::CALIB_IMAGES)]
         vlad_images: usize,
-        /// Procedural images to calibrate the int8 variant (xfeat_int8.onnx) on; 0: none.
-        #[arg(long, default_value_t = 32)]
+        /// Training-scene renders to calibrate the int8 variant (xfeat_int8.onnx) on; 0: none.
+        #[arg(long, default_value_t = kprl::xfeat_files::INT8_IMAGES)]
         int8_images: usize,
+        /// Fit and calibrate on procedural textured images instead of training-scene renders.
+        #[arg(long)]
+        procedural_calib: bool,
     },
     /// Loads an extractor file through the runtime and times `extract` on a textured frame.
     Bench {
@@ -78,6 +81,7 @@ fn try_main() -> Result<()> {
             vlad_k,
             vlad_images,
             int8_images,
+            procedural_calib,
         } => {
             if !wheel.exists() {
                 anyhow::bail!(
@@ -90,14 +94,20 @@ fn try_main() -> Result<()> {
                 height,
                 ..Default::default()
             };
-            let opts = models::BuildOptions {
-                vlad: models::VladFit {
-                    k: vlad_k,
-                    images: vlad_images,
-                    seed: 1,
-                },
-                int8_images,
-            };
+            let mut opts = kprl::xfeat_files::default_build_options(width, height);
+            opts.vlad.k = vlad_k;
+            opts.vlad.images = vlad_images;
+            opts.int8_images = int8_images;
+            if procedural_calib {
+                opts.calib = None;
+            } else {
+                opts.calib = Some(kprl::xfeat_files::training_calib_frames(
+                    vlad_images.max(int8_images),
+                    width,
+                    height,
+                    kprl::xfeat_files::CALIB_SEED,
+                ));
+            }
             let built = models::build_xfeat_files(&wheel, &out, &cfg, &opts)
                 .with_context(|| format!("converting {}", wheel.display()))?;
             for b in &built {

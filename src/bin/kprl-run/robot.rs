@@ -32,7 +32,7 @@ pub fn run(
         )));
     }
     let extractor = wiring::build_extractor(cfg).map_err(Failure::config)?;
-    let policy = wiring::build_policy(cfg).map_err(Failure::config)?;
+    let policy = wiring::build_policy(cfg, extractor.global_dim()).map_err(Failure::config)?;
     let (ext_name, pol_name) = (extractor.name().to_string(), policy.name().to_string());
     let (w, h) = extractor.input_size();
     let goal = load_goal_image(goal_path, w, h).map_err(Failure::config)?;

@@ -106,7 +106,7 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         )));
     }
     let extractor = wiring::build_extractor(cfg).map_err(Failure::config)?;
-    let policy = wiring::build_policy(cfg).map_err(Failure::config)?;
+    let policy = wiring::build_policy(cfg, extractor.global_dim()).map_err(Failure::config)?;
     let (ext_name, pol_name) = (extractor.name().to_string(), policy.name().to_string());
     let (width, height) = extractor.input_size();
     let (eps, world) = episodes(args).map_err(Failure::config)?;

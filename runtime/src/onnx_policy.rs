@@ -1,0 +1,362 @@
+//! The ONNX policy (the trained KeypointRL step function), run by tract.
+//!
+//! The trainer (`sim_backend::train`) writes its weights as safetensors; `models` turns them
+//! into an ONNX *step function* that meets [`contract`]: this step's features and the
+//! recurrent state in, the action logits, the value and the next state out. The runtime
+//! keeps the state between steps and zeroes it at every episode start.
+//!
+//! Loading checks every input and output name and shape against the extractor the loop
+//! runs with (the global descriptor size must agree), and refuses a file that does not meet
+//! the contract, naming what is wrong.
+
+use std::path::Path;
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::plan::SimpleState;
+use tract_onnx::tract_hir::infer::Factoid;
+
+use crate::features::{MATCH_FEATURE_DIM, MAX_KEYPOINTS};
+use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+
+/// Names, shapes and metadata of a kprl policy ONNX file.
+///
+/// Inputs (all f32): `matches` `[1, 48, 8]` (the paper's per-match rows, zero where there is
+/// no match), `mask` `[1, 48]` (1 for a match), `g_obs` / `g_goal` `[1, G]` (global
+/// descriptors of observation and goal), `w_global` `[1, 1]` (the paper's fusion weight,
+/// computed by the runtime), `h_in` `[1, S]` (recurrent state, zeros at episode start).
+/// Outputs (f32): `logits` `[1, 3]` (forward, left, right), `value` `[1, 1]`, `h_out`
+/// `[1, S]`.
+/// Metadata: [`META_CONTRACT`] = [`CONTRACT_VERSION`], [`META_NAME`], [`META_GLOBAL_DIM`],
+/// [`META_STATE_DIM`], informational [`META_VARIANT`], [`META_TRAINING`].
+pub mod contract {
+    pub const CONTRACT_VERSION: &str = "kprl-policy/1";
+    pub const IN_MATCHES: &str = "matches";
+    pub const IN_MASK: &str = "mask";
+    pub const IN_G_OBS: &str = "g_obs";
+    pub const IN_G_GOAL: &str = "g_goal";
+    pub const IN_W_GLOBAL: &str = "w_global";
+    pub const IN_STATE: &str = "h_in";
+    pub const OUT_LOGITS: &str = "logits";
+    pub const OUT_VALUE: &str = "value";
+    pub const OUT_STATE: &str = "h_out";
+    /// Inputs in the order the runtime feeds them.
+    pub const INPUTS: [&str; 6] = [
+        IN_MATCHES,
+        IN_MASK,
+        IN_G_OBS,
+        IN_G_GOAL,
+        IN_W_GLOBAL,
+        IN_STATE,
+    ];
+    pub const OUTPUTS: [&str; 3] = [OUT_LOGITS, OUT_VALUE, OUT_STATE];
+
+    pub const META_CONTRACT: &str = "kprl.contract";
+    pub const META_NAME: &str = "kprl.name";
+    pub const META_GLOBAL_DIM: &str = "kprl.global_dim";
+    pub const META_STATE_DIM: &str = "kprl.state_dim";
+    pub const META_VARIANT: &str = "kprl.variant";
+    pub const META_TRAINING: &str = "kprl.training";
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyLoadError {
+    #[error("{path}: cannot load ONNX policy: {msg}")]
+    Tract { path: String, msg: String },
+    #[error("{path}: metadata {key}: {msg} (see runtime::onnx_policy::contract)")]
+    Metadata {
+        path: String,
+        key: &'static str,
+        msg: String,
+    },
+    #[error("{path}: input {index} is {found:?}, expected {name:?} (inputs must be {:?}); see runtime::onnx_policy::contract", contract::INPUTS)]
+    Input {
+        path: String,
+        index: usize,
+        name: &'static str,
+        found: String,
+    },
+    #[error(
+        "{path}: no output named {name:?} (outputs: {found:?}); see runtime::onnx_policy::contract"
+    )]
+    MissingOutput {
+        path: String,
+        name: &'static str,
+        found: Vec<String>,
+    },
+    #[error("{path}: {name} has shape {got}, expected {expected}")]
+    Shape {
+        path: String,
+        name: &'static str,
+        expected: String,
+        got: String,
+    },
+    #[error(
+        "{path}: the policy was trained on {policy}-d global descriptors but the extractor gives \
+         {extractor}-d; use the policy trained for this extractor (see models/README.md)"
+    )]
+    GlobalDim {
+        path: String,
+        policy: usize,
+        extractor: usize,
+    },
+}
+
+/// A policy ONNX file run by tract, with its recurrent state.
+pub struct OnnxPolicy {
+    name: String,
+    global_dim: usize,
+    state_dim: usize,
+    plan: TypedSimpleState,
+    outputs: [usize; 3],
+    /// Input tensors, allocated at load and overwritten in place every step.
+    inputs: [Tensor; 6],
+    state: Vec<f32>,
+}
+
+impl std::fmt::Debug for OnnxPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OnnxPolicy")
+            .field("name", &self.name)
+            .field("global_dim", &self.global_dim)
+            .field("state_dim", &self.state_dim)
+            .finish()
+    }
+}
+
+fn read_props(model: &InferenceModel) -> Vec<(String, String)> {
+    model
+        .properties
+        .iter()
+        .filter_map(|(k, t)| {
+            let key = k.strip_prefix("onnx.metadata_props.")?;
+            let v = t.try_as_plain_ram().ok()?.to_scalar::<String>().ok()?;
+            Some((key.to_string(), v.clone()))
+        })
+        .collect()
+}
+
+impl OnnxPolicy {
+    /// Loads and checks the policy at `path` for an extractor giving `global_dim`-d global
+    /// descriptors.
+    pub fn load(path: impl AsRef<Path>, global_dim: usize) -> Result<Self, PolicyLoadError> {
+        let path = path.as_ref();
+        let p = path.display().to_string();
+        let tract_err = |e: TractError| PolicyLoadError::Tract {
+            path: p.clone(),
+            msg: format!("{e:#}"),
+        };
+        let model = tract_onnx::onnx().model_for_path(path).map_err(tract_err)?;
+        let props = read_props(&model);
+        let meta = |key: &str| props.iter().find(|(k, _)| k == key).map(|(_, v)| v.clone());
+        match meta(contract::META_CONTRACT) {
+            Some(v) if v == contract::CONTRACT_VERSION => {}
+            other => {
+                return Err(PolicyLoadError::Metadata {
+                    path: p,
+                    key: contract::META_CONTRACT,
+                    msg: format!(
+                        "{other:?}, this runtime reads {:?} (is this an extractor file?)",
+                        contract::CONTRACT_VERSION
+                    ),
+                })
+            }
+        }
+        let dim = |key: &'static str| -> Result<usize, PolicyLoadError> {
+            let v = meta(key).ok_or_else(|| PolicyLoadError::Metadata {
+                path: p.clone(),
+                key,
+                msg: "missing".into(),
+            })?;
+            v.trim().parse().map_err(|_| PolicyLoadError::Metadata {
+                path: p.clone(),
+                key,
+                msg: format!("{v:?} is not an integer"),
+            })
+        };
+        let g = dim(contract::META_GLOBAL_DIM)?;
+        let s = dim(contract::META_STATE_DIM)?;
+        if g != global_dim {
+            return Err(PolicyLoadError::GlobalDim {
+                path: p,
+                policy: g,
+                extractor: global_dim,
+            });
+        }
+
+        let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
+        for (index, name) in contract::INPUTS.iter().enumerate() {
+            let found = inputs
+                .get(index)
+                .map(|o| model.node(o.node).name.clone())
+                .unwrap_or_else(|| "nothing".into());
+            if found != *name {
+                return Err(PolicyLoadError::Input {
+                    path: p,
+                    index,
+                    name,
+                    found,
+                });
+            }
+        }
+        if inputs.len() != contract::INPUTS.len() {
+            return Err(PolicyLoadError::Input {
+                path: p,
+                index: contract::INPUTS.len(),
+                name: "no further input",
+                found: format!("{} inputs", inputs.len()),
+            });
+        }
+        let shapes: [Vec<usize>; 6] = [
+            vec![1, MAX_KEYPOINTS, MATCH_FEATURE_DIM],
+            vec![1, MAX_KEYPOINTS],
+            vec![1, g],
+            vec![1, g],
+            vec![1, 1],
+            vec![1, s],
+        ];
+        let mut model = model;
+        for (i, shape) in shapes.iter().enumerate() {
+            // The declared shape must agree with the contract (or be left symbolic).
+            let f = model.input_fact(i).map_err(tract_err)?;
+            if let Some(dims) = f.shape.concretize() {
+                let dims: Vec<usize> = dims
+                    .iter()
+                    .filter_map(|d| d.as_i64().map(|v| v as usize))
+                    .collect();
+                if dims != *shape {
+                    return Err(PolicyLoadError::Shape {
+                        path: p,
+                        name: contract::INPUTS[i],
+                        expected: format!("{shape:?}"),
+                        got: format!("{dims:?}"),
+                    });
+                }
+            }
+            model = model
+                .with_input_fact(i, f32::fact(shape).into())
+                .map_err(tract_err)?;
+        }
+        let model = model.into_optimized().map_err(tract_err)?;
+        let outs = model.output_outlets().map_err(tract_err)?.to_vec();
+        let out_names: Vec<String> = outs
+            .iter()
+            .map(|o| {
+                model
+                    .outlet_label(*o)
+                    .map(str::to_string)
+                    .unwrap_or_else(|| model.node(o.node).name.clone())
+            })
+            .collect();
+        let mut outputs = [0; 3];
+        for (slot, (name, want)) in contract::OUTPUTS
+            .iter()
+            .zip([vec![1, 3], vec![1, 1], vec![1, s]])
+            .enumerate()
+        {
+            let Some(ix) = out_names.iter().position(|n| n == name) else {
+                return Err(PolicyLoadError::MissingOutput {
+                    path: p,
+                    name,
+                    found: out_names,
+                });
+            };
+            let fact = model.outlet_fact(outs[ix]).map_err(tract_err)?;
+            let got = fact.shape.as_concrete().map(|d| d.to_vec());
+            if got.as_deref() != Some(&want[..]) || fact.datum_type != f32::datum_type() {
+                return Err(PolicyLoadError::Shape {
+                    path: p,
+                    name,
+                    expected: format!("f32 {want:?}"),
+                    got: format!("{:?} {:?}", fact.datum_type, fact.shape),
+                });
+            }
+            outputs[slot] = ix;
+        }
+        let plan = model.into_runnable().map_err(tract_err)?;
+        let plan = SimpleState::new(&plan).map_err(tract_err)?;
+        let inputs = shapes.map(|sh| Tensor::zero::<f32>(&sh).expect("f32 zeros"));
+        Ok(OnnxPolicy {
+            name: meta(contract::META_NAME).unwrap_or_else(|| "onnx-policy".into()),
+            global_dim: g,
+            state_dim: s,
+            plan,
+            outputs,
+            inputs,
+            state: vec![0.0; s],
+        })
+    }
+
+    pub fn global_dim(&self) -> usize {
+        self.global_dim
+    }
+
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    /// The recurrent state after the last step.
+    pub fn state(&self) -> &[f32] {
+        &self.state
+    }
+}
+
+fn fill(t: &mut Tensor, src: &[f32]) -> Result<(), PolicyError> {
+    let mut view = t
+        .try_as_plain_ram_mut()
+        .map_err(|_| PolicyError::Inference("policy input tensor is not in plain memory"))?;
+    let dst = view
+        .as_slice_mut::<f32>()
+        .map_err(|_| PolicyError::Inference("policy input tensor is not f32"))?;
+    if dst.len() != src.len() {
+        return Err(PolicyError::Inference("policy input has the wrong size"));
+    }
+    dst.copy_from_slice(src);
+    Ok(())
+}
+
+impl Policy for OnnxPolicy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self) {
+        self.state.iter_mut().for_each(|v| *v = 0.0);
+    }
+
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        if input.g_obs.len() != self.global_dim || input.g_goal.len() != self.global_dim {
+            return Err(PolicyError::Inference(
+                "global descriptor size differs from the policy's",
+            ));
+        }
+        fill(&mut self.inputs[0], input.matches.rows.as_flattened())?;
+        fill(&mut self.inputs[1], &input.matches.mask)?;
+        fill(&mut self.inputs[2], input.g_obs)?;
+        fill(&mut self.inputs[3], input.g_goal)?;
+        fill(&mut self.inputs[4], &[input.w_global])?;
+        fill(&mut self.inputs[5], &self.state)?;
+        let feed: TVec<TValue> = self
+            .inputs
+            .iter()
+            .map(|t| t.clone().into_tvalue())
+            .collect();
+        let res = self
+            .plan
+            .run(feed)
+            .map_err(|_| PolicyError::Inference("tract run failed"))?;
+        let get = |slot: usize| -> Result<&[f32], PolicyError> {
+            res[self.outputs[slot]]
+                .try_as_plain_ram()
+                .and_then(|v| v.as_slice::<f32>())
+                .map_err(|_| PolicyError::Inference("policy output is not f32"))
+        };
+        let (logits, value, state) = (get(0)?, get(1)?, get(2)?);
+        out.logits.copy_from_slice(&logits[..3]);
+        out.value = value[0];
+        if !logits.iter().chain(state).all(|v| v.is_finite()) {
+            return Err(PolicyError::NonFinite);
+        }
+        self.state.copy_from_slice(state);
+        Ok(())
+    }
+}

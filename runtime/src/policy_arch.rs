@@ -1,0 +1,145 @@
+//! The KeypointRL network's architecture: sizes, the fusion variant and the names of its
+//! weights. Shared by the trainer (`sim_backend::train`, which defines the forward pass in
+//! the autodiff framework) and the exporter (`models::policy`, which writes the same forward
+//! pass as an ONNX step function), so both agree on every tensor without depending on each
+//! other.
+//!
+//! The network (the paper's Fig. 2): each match's 8-d row → FC → ReLU → FC → ReLU, masked
+//! mean over matches → FC → ReLU → GRU (local branch); `[g_obs * s, g_goal * s]` → FC → ReLU
+//! (global branch, `s = sqrt(G)` so the L2-normalised descriptors have unit-scale entries);
+//! `f = w * global + (1 - w) * local` with `w = fusion_a * w_global + fusion_b`; a GRU core
+//! on `f`; linear actor (3 logits) and critic heads. GRUs follow PyTorch's convention (gates
+//! r, z, n; reset applied after the hidden matmul). Linear weights are `[out, in]`.
+//! The recurrent state is `[h_local, h_core]`, `2 * hidden` floats.
+
+use serde::{Deserialize, Serialize};
+
+/// How the global and local branches are combined.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fusion {
+    /// The paper's situational weight `w_global` (KeypointRL).
+    Paper,
+    /// A fixed 0.5 / 0.5 mix (the fusion ablation).
+    Fixed,
+    /// Global branch only (the NetVLAD baseline analogue).
+    GlobalOnly,
+    /// Local (keypoint) branch only.
+    LocalOnly,
+}
+
+impl Fusion {
+    /// `(a, b)` in `w = a * w_global + b`.
+    pub fn coefficients(self) -> (f32, f32) {
+        match self {
+            Fusion::Paper => (1.0, 0.0),
+            Fusion::Fixed => (0.0, 0.5),
+            Fusion::GlobalOnly => (0.0, 1.0),
+            Fusion::LocalOnly => (0.0, 0.0),
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Fusion::Paper => "keypointrl",
+            Fusion::Fixed => "fixed-fusion",
+            Fusion::GlobalOnly => "global-only",
+            Fusion::LocalOnly => "local-only",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Fusion> {
+        [
+            Fusion::Paper,
+            Fusion::Fixed,
+            Fusion::GlobalOnly,
+            Fusion::LocalOnly,
+        ]
+        .into_iter()
+        .find(|f| f.as_str() == s)
+    }
+}
+
+/// Sizes and variant of one policy network.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyArch {
+    /// Global descriptor size G (the extractor's).
+    pub global_dim: usize,
+    /// Width of the per-match MLP.
+    pub match_hidden: usize,
+    /// Width of the branches, the GRUs and the fused vector.
+    pub hidden: usize,
+    pub fusion: Fusion,
+}
+
+impl PolicyArch {
+    pub fn new(global_dim: usize, fusion: Fusion) -> Self {
+        PolicyArch {
+            global_dim,
+            match_hidden: 64,
+            hidden: 128,
+            fusion,
+        }
+    }
+
+    pub fn state_dim(&self) -> usize {
+        2 * self.hidden
+    }
+
+    /// Scale applied to both global descriptors before the global FC.
+    pub fn global_scale(&self) -> f32 {
+        (self.global_dim.max(1) as f32).sqrt()
+    }
+
+    /// Every weight tensor: name and shape `[out, in]` / `[out]`.
+    pub fn tensors(&self) -> Vec<(&'static str, Vec<usize>)> {
+        let (m, h, g) = (self.match_hidden, self.hidden, self.global_dim);
+        let d = crate::features::MATCH_FEATURE_DIM;
+        vec![
+            (names::MATCH_FC1_W, vec![m, d]),
+            (names::MATCH_FC1_B, vec![m]),
+            (names::MATCH_FC2_W, vec![m, m]),
+            (names::MATCH_FC2_B, vec![m]),
+            (names::LOCAL_FC_W, vec![h, m]),
+            (names::LOCAL_FC_B, vec![h]),
+            (names::LOCAL_GRU_W_IH, vec![3 * h, h]),
+            (names::LOCAL_GRU_W_HH, vec![3 * h, h]),
+            (names::LOCAL_GRU_B_IH, vec![3 * h]),
+            (names::LOCAL_GRU_B_HH, vec![3 * h]),
+            (names::GLOBAL_FC_W, vec![h, 2 * g]),
+            (names::GLOBAL_FC_B, vec![h]),
+            (names::CORE_GRU_W_IH, vec![3 * h, h]),
+            (names::CORE_GRU_W_HH, vec![3 * h, h]),
+            (names::CORE_GRU_B_IH, vec![3 * h]),
+            (names::CORE_GRU_B_HH, vec![3 * h]),
+            (names::ACTOR_W, vec![3, h]),
+            (names::ACTOR_B, vec![3]),
+            (names::CRITIC_W, vec![1, h]),
+            (names::CRITIC_B, vec![1]),
+        ]
+    }
+}
+
+/// Weight names (safetensors keys in the trainer's checkpoints).
+pub mod names {
+    pub const MATCH_FC1_W: &str = "match.fc1.weight";
+    pub const MATCH_FC1_B: &str = "match.fc1.bias";
+    pub const MATCH_FC2_W: &str = "match.fc2.weight";
+    pub const MATCH_FC2_B: &str = "match.fc2.bias";
+    pub const LOCAL_FC_W: &str = "local.fc.weight";
+    pub const LOCAL_FC_B: &str = "local.fc.bias";
+    pub const LOCAL_GRU_W_IH: &str = "local.gru.w_ih";
+    pub const LOCAL_GRU_W_HH: &str = "local.gru.w_hh";
+    pub const LOCAL_GRU_B_IH: &str = "local.gru.b_ih";
+    pub const LOCAL_GRU_B_HH: &str = "local.gru.b_hh";
+    pub const GLOBAL_FC_W: &str = "global.fc.weight";
+    pub const GLOBAL_FC_B: &str = "global.fc.bias";
+    pub const CORE_GRU_W_IH: &str = "core.gru.w_ih";
+    pub const CORE_GRU_W_HH: &str = "core.gru.w_hh";
+    pub const CORE_GRU_B_IH: &str = "core.gru.b_ih";
+    pub const CORE_GRU_B_HH: &str = "core.gru.b_hh";
+    pub const ACTOR_W: &str = "actor.weight";
+    pub const ACTOR_B: &str = "actor.bias";
+    pub const CRITIC_W: &str = "critic.weight";
+    pub const CRITIC_B: &str = "critic.bias";
+}

@@ -1,0 +1,281 @@
+//! Training environments: simulated robots in the training scenes, observed through the
+//! runtime's own perception (the extractor the robot runs, `runtime::features` matching and
+//! fusion weight), with the paper's self-supervised reward or Habitat's dense one.
+//!
+//! A [`Worker`] owns an extractor and several environments and runs on its own thread; the
+//! trainer steps all workers in lock step (one action per environment per step).
+
+use std::sync::Arc;
+
+use runtime::features::{
+    fusion_weight, match_features, self_supervised_reward, DescriptorCode, Features, MatchSet,
+    RewardConfig, MATCH_FEATURE_DIM, MAX_KEYPOINTS,
+};
+use runtime::hal::Camera;
+use runtime::msg::{Action, Frame};
+use runtime::perception::Extractor;
+
+use crate::episode::sample_episode;
+use crate::rng::{mix_seed, Rng};
+use crate::{Scene, SimBackend, SimConfig};
+
+/// Which reward the environment pays.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardKind {
+    /// `w_match * delta n_match + 1[success] * r_success` (the paper; no distance used).
+    SelfSupervised,
+    /// Habitat's `-0.01 + (d_prev - d_now) + 2.5 * 1[success]` (geodesic distance).
+    Dense,
+}
+
+#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+pub struct EnvConfig {
+    pub reward: RewardKind,
+    pub reward_cfg: RewardConfig,
+    pub max_steps: u32,
+    pub match_ratio: f32,
+}
+
+/// One environment's observation after a step (or after a reset).
+#[derive(Clone)]
+pub struct Obs {
+    pub rows: [[f32; MATCH_FEATURE_DIM]; MAX_KEYPOINTS],
+    pub mask: [f32; MAX_KEYPOINTS],
+    /// `[g_obs, g_goal]`.
+    pub globals: Vec<f32>,
+    pub w_global: f32,
+    pub n_match: usize,
+    /// Reward of the action that led here (0 after a reset without an action).
+    pub reward: f32,
+    /// The action ended the episode; this observation is the first of a new one.
+    pub done: bool,
+    /// The oracle expert's action for this observation (for the optional imitation warm-up).
+    pub expert: Action,
+    /// Set when `done`: the finished episode's statistics.
+    pub finished: Option<Finished>,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Finished {
+    pub success: bool,
+    pub spl: f64,
+    pub steps: u32,
+    pub ret: f32,
+}
+
+struct Slot {
+    sim: SimBackend,
+    goal: Box<Features>,
+    n_prev: usize,
+    d_prev: f64,
+    ret: f32,
+}
+
+/// Several environments sharing one extractor.
+pub struct Worker<E: Extractor> {
+    extractor: E,
+    scenes: Vec<Arc<Scene>>,
+    cfg: EnvConfig,
+    sim_cfg: SimConfig,
+    rng: Rng,
+    next_id: u64,
+    slots: Vec<Slot>,
+    frame: Frame,
+    obs_feats: Box<Features>,
+    matches: MatchSet,
+    code: DescriptorCode,
+}
+
+impl<E: Extractor> Worker<E> {
+    /// `n_envs` environments in `scenes`; episode choice and noise are seeded by `seed`.
+    pub fn new(
+        extractor: E,
+        scenes: Vec<Arc<Scene>>,
+        n_envs: usize,
+        cfg: EnvConfig,
+        seed: u64,
+    ) -> Self {
+        let (w, h) = extractor.input_size();
+        let sim_cfg = SimConfig {
+            width: w,
+            height: h,
+            noise: true,
+            seed,
+            ..SimConfig::default()
+        };
+        let d = extractor.desc_dim();
+        let mut wk = Worker {
+            scenes,
+            cfg,
+            rng: Rng::new(mix_seed(seed, 0x7a11)),
+            next_id: seed.wrapping_mul(1_000_003),
+            slots: Vec::with_capacity(n_envs),
+            frame: Frame::new(w, h),
+            obs_feats: Features::boxed(w, h, d),
+            matches: MatchSet::default(),
+            code: DescriptorCode::default_for(d),
+            sim_cfg,
+            extractor,
+        };
+        for _ in 0..n_envs {
+            let scene = wk.scenes[0].clone();
+            wk.slots.push(Slot {
+                sim: SimBackend::from_shared_scene(scene, wk.sim_cfg.clone()),
+                goal: Features::boxed(w, h, d),
+                n_prev: 0,
+                d_prev: 0.0,
+                ret: 0.0,
+            });
+        }
+        wk
+    }
+
+    pub fn n_envs(&self) -> usize {
+        self.slots.len()
+    }
+
+    /// Starts a new episode in slot `i` (random training scene and episode).
+    fn reset_slot(&mut self, i: usize) -> Result<(), String> {
+        let scene = self.scenes[self.rng.index(self.scenes.len())].clone();
+        let ep = loop {
+            self.next_id += 1;
+            if let Some(ep) = sample_episode(&scene, &mut self.rng, self.next_id) {
+                break ep;
+            }
+        };
+        let slot = &mut self.slots[i];
+        if slot.sim.scene().seed != scene.seed {
+            slot.sim = SimBackend::from_shared_scene(scene, self.sim_cfg.clone());
+        }
+        slot.sim.set_episode(&ep).map_err(|e| e.to_string())?;
+        slot.sim
+            .render_goal(&mut self.frame)
+            .map_err(|e| e.to_string())?;
+        self.extractor
+            .extract(&self.frame, &mut slot.goal)
+            .map_err(|e| e.to_string())?;
+        slot.ret = 0.0;
+        slot.d_prev = slot.sim.geodesic_to_goal();
+        Ok(())
+    }
+
+    /// Observes slot `i` now into `out` (features, matches, fusion weight, expert action).
+    fn observe(&mut self, i: usize, out: &mut Obs) -> Result<(), String> {
+        let slot = &mut self.slots[i];
+        let mut cam = slot.sim.camera();
+        cam.capture(&mut self.frame).map_err(|e| e.to_string())?;
+        self.extractor
+            .extract(&self.frame, &mut self.obs_feats)
+            .map_err(|e| e.to_string())?;
+        match_features(
+            &self.obs_feats,
+            &slot.goal,
+            &self.code,
+            self.cfg.match_ratio,
+            &mut self.matches,
+        );
+        let n = self.matches.n_match();
+        let (go, gg) = (&self.obs_feats.global[..], &slot.goal.global[..]);
+        out.rows = self.matches.rows;
+        out.mask = self.matches.mask;
+        out.globals.clear();
+        out.globals.extend_from_slice(go);
+        out.globals.extend_from_slice(gg);
+        out.w_global = fusion_weight(go, gg, n, MAX_KEYPOINTS);
+        out.n_match = n;
+        out.expert = slot.sim.oracle_action().unwrap_or(Action::Forward);
+        Ok(())
+    }
+
+    /// First observations of fresh episodes in every slot.
+    pub fn reset_all(&mut self, out: &mut [Obs]) -> Result<(), String> {
+        for i in 0..self.slots.len() {
+            self.reset_slot(i)?;
+            self.observe(i, &mut out[i])?;
+            self.slots[i].n_prev = out[i].n_match;
+            out[i].reward = 0.0;
+            out[i].done = false;
+            out[i].finished = None;
+        }
+        Ok(())
+    }
+
+    /// Applies one action per slot, pays the reward, resets finished episodes, observes.
+    pub fn step(&mut self, actions: &[Action], out: &mut [Obs]) -> Result<(), String> {
+        for (i, &a) in actions.iter().enumerate() {
+            let slot = &mut self.slots[i];
+            slot.sim.step(a);
+            let success = slot.sim.is_success();
+            let timeout = slot.sim.steps() >= self.cfg.max_steps;
+            if success || timeout {
+                // The episode ended with this action: the reward needs no new observation
+                // except for the match term, taken from the final view.
+                self.observe(i, &mut out[i])?;
+                let slot = &self.slots[i];
+                let d_now = slot.sim.geodesic_to_goal();
+                let r = self.reward(slot.n_prev, out[i].n_match, slot.d_prev, d_now, success);
+                let slot = &mut self.slots[i];
+                slot.ret += r;
+                let outcome = slot.sim.outcome().map_err(|e| e.to_string())?;
+                let fin = Finished {
+                    success,
+                    spl: outcome.spl(),
+                    steps: slot.sim.steps(),
+                    ret: slot.ret,
+                };
+                self.reset_slot(i)?;
+                self.observe(i, &mut out[i])?;
+                self.slots[i].n_prev = out[i].n_match;
+                out[i].reward = r;
+                out[i].done = true;
+                out[i].finished = Some(fin);
+            } else {
+                self.observe(i, &mut out[i])?;
+                let slot = &self.slots[i];
+                let d_now = slot.sim.geodesic_to_goal();
+                let r = self.reward(slot.n_prev, out[i].n_match, slot.d_prev, d_now, false);
+                let slot = &mut self.slots[i];
+                slot.ret += r;
+                slot.n_prev = out[i].n_match;
+                slot.d_prev = d_now;
+                out[i].reward = r;
+                out[i].done = false;
+                out[i].finished = None;
+            }
+        }
+        Ok(())
+    }
+
+    fn reward(&self, n_prev: usize, n_now: usize, d_prev: f64, d_now: f64, success: bool) -> f32 {
+        match self.cfg.reward {
+            RewardKind::SelfSupervised => {
+                self_supervised_reward(&self.cfg.reward_cfg, n_prev, n_now, success)
+            }
+            RewardKind::Dense => {
+                let progress = if d_prev.is_finite() && d_now.is_finite() {
+                    (d_prev - d_now) as f32
+                } else {
+                    0.0
+                };
+                -0.01 + progress + if success { 2.5 } else { 0.0 }
+            }
+        }
+    }
+}
+
+impl Obs {
+    pub fn new(global_dim: usize) -> Self {
+        Obs {
+            rows: [[0.0; MATCH_FEATURE_DIM]; MAX_KEYPOINTS],
+            mask: [0.0; MAX_KEYPOINTS],
+            globals: Vec::with_capacity(2 * global_dim),
+            w_global: 1.0,
+            n_match: 0,
+            reward: 0.0,
+            done: false,
+            expert: Action::Forward,
+            finished: None,
+        }
+    }
+}

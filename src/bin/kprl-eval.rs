@@ -1,0 +1,143 @@
+//! `kprl-eval`: the paper's Table I (average return, success rate, SPL) on fixed held-out
+//! episodes, through the runtime's own perception, policy and control loop.
+//!
+//! ```text
+//! kprl-eval                                   # shipped KeypointRL f32 + int8, oracle + self-stop
+//! kprl-eval --algo global-only=runs/global/policy.onnx --json table.json
+//! ```
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _, Result};
+use clap::Parser;
+use kprl::eval::{evaluate, markdown_table, Arrival, EvalSpec};
+use runtime::config::Config;
+use runtime::features::RewardConfig;
+use sim_backend::EpisodeSet;
+
+#[derive(Parser)]
+#[command(about = "Evaluate policies on held-out simulator episodes (the paper's Table I)")]
+struct Cli {
+    /// Episode file (JSON, kprl-sim episodes); default: the committed 240 test episodes.
+    #[arg(long, default_value = "models/eval/test_episodes.json")]
+    episodes: PathBuf,
+    /// Evaluate only the first N episodes.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// `NAME=POLICY` (a policy file or a builtin name); repeatable. Default: `KeypointRL=keypointrl`
+    /// and `KeypointRL int8=keypointrl-int8`.
+    #[arg(long = "algo")]
+    algos: Vec<String>,
+    /// Extractor for every row ("xfeat", "xfeat-int8", a path, "builtin:patch").
+    #[arg(long, default_value = "xfeat")]
+    extractor: String,
+    /// Also run every algorithm with self-decided stopping (n_match >= control.arrival_min_matches).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    self_stop: bool,
+    /// Robot config (TOML) for the loop settings.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Write all results (per episode) as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Reward constants for the average-return column (the training defaults).
+    #[arg(long, default_value_t = 0.1)]
+    w_match: f32,
+    #[arg(long, default_value_t = 10.0)]
+    r_success: f32,
+}
+
+fn main() {
+    if let Err(e) = try_main() {
+        eprintln!("kprl-eval: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn try_main() -> Result<()> {
+    let cli = Cli::parse();
+    let cfg = match &cli.config {
+        Some(p) => Config::from_file(p).with_context(|| format!("loading {}", p.display()))?,
+        None => Config::default(),
+    };
+    let path = if cli.episodes.is_relative() && !cli.episodes.exists() {
+        kprl::xfeat_files::repo_root().join(&cli.episodes)
+    } else {
+        cli.episodes.clone()
+    };
+    let set = EpisodeSet::load(&path)?;
+    let mut eps = set.episodes;
+    if let Some(n) = cli.limit {
+        eps.truncate(n);
+    }
+    if eps.is_empty() {
+        bail!("{}: no episodes", path.display());
+    }
+    let algos: Vec<(String, String)> = if cli.algos.is_empty() {
+        vec![
+            ("KeypointRL".into(), "keypointrl".into()),
+            ("KeypointRL int8".into(), "keypointrl-int8".into()),
+        ]
+    } else {
+        cli.algos
+            .iter()
+            .map(|a| {
+                a.split_once('=')
+                    .map(|(n, p)| (n.to_string(), p.to_string()))
+                    .with_context(|| format!("--algo {a:?}: expected NAME=POLICY"))
+            })
+            .collect::<Result<_>>()?
+    };
+    let reward = RewardConfig {
+        w_match: cli.w_match,
+        r_success: cli.r_success,
+    };
+    let mut results = Vec::new();
+    let mut arrivals = vec![Arrival::Oracle];
+    if cli.self_stop {
+        arrivals.push(Arrival::SelfStop {
+            min_matches: cfg.control.arrival_min_matches as usize,
+        });
+    }
+    for arrival in arrivals {
+        for (name, policy) in &algos {
+            let spec = EvalSpec {
+                algorithm: name.clone(),
+                extractor: cli.extractor.clone(),
+                policy: policy.clone(),
+                arrival,
+            };
+            let t0 = std::time::Instant::now();
+            let r = evaluate(&spec, &cfg, &eps, cli.threads, reward)
+                .with_context(|| format!("evaluating {name}"))?;
+            eprintln!(
+                "kprl-eval: {name} ({arrival:?}): SR {:.3} SPL {:.3} on {} episodes in {:.0} s",
+                r.success_rate,
+                r.spl,
+                r.episodes.len(),
+                t0.elapsed().as_secs_f64()
+            );
+            results.push(r);
+        }
+    }
+    println!(
+        "Episodes: {} ({} episodes, {} scenes)\n",
+        path.display(),
+        eps.len(),
+        {
+            let mut s: Vec<u64> = eps.iter().map(|e| e.scene_seed).collect();
+            s.sort_unstable();
+            s.dedup();
+            s.len()
+        }
+    );
+    print!("{}", markdown_table(&results));
+    if let Some(j) = &cli.json {
+        std::fs::write(j, serde_json::to_string_pretty(&results)?)
+            .with_context(|| format!("writing {}", j.display()))?;
+        eprintln!("kprl-eval: wrote {}", j.display());
+    }
+    Ok(())
+}

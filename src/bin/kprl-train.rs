@@ -1,0 +1,355 @@
+//! `kprl-train`: trains a KeypointRL policy (or a baseline) offline in the simulator with
+//! PPO, and exports it as the ONNX step function `kprl-run` loads.
+//!
+//! ```text
+//! kprl-train --variant keypointrl --frames 1000000 --out runs/keypointrl     # train
+//! kprl-train --out runs/keypointrl --resume                                  # continue
+//! kprl-train plot runs/keypointrl/train.csv --out fig3.png                   # Figure 3
+//! ```
+//!
+//! Every environment observes through the extractor the robot runs (XFeat ONNX by default,
+//! `models/generated/xfeat.onnx`, built on first use) and the runtime's matching; the
+//! reward is the paper's self-supervised one unless `--reward dense`.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use runtime::features::RewardConfig;
+use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
+use runtime::perception::Extractor;
+use runtime::policy_arch::{Fusion, PolicyArch};
+use sim_backend::train::ppo::ExtractorFactory;
+use sim_backend::train::{EnvConfig, RewardKind, TrainConfig, Trainer, UpdateStats};
+use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
+
+#[derive(Parser)]
+#[command(
+    about = "Train a KeypointRL policy with PPO in the simulator and export it to ONNX",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    train: TrainArgs,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Plots success rate vs training frames (the paper's Figure 3) from train.csv files.
+    Plot {
+        /// One or more train.csv files (one line each, labelled by their folder name).
+        csv: Vec<PathBuf>,
+        #[arg(long, default_value = "training_curve.png")]
+        out: PathBuf,
+    },
+    /// Exports a checkpoint folder to policy.onnx + policy_int8.onnx.
+    Export {
+        /// A folder written by kprl-train (policy.safetensors + train_config.json).
+        dir: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Variant {
+    /// The paper's method: local + global with the situational fusion weight.
+    Keypointrl,
+    /// Global descriptor only (the NetVLAD baseline analogue).
+    GlobalOnly,
+    /// Keypoint branch only.
+    LocalOnly,
+    /// Fixed 0.5 fusion (ablation).
+    FixedFusion,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Reward {
+    /// w_match * delta n_match + 1[success] * r_success (the paper).
+    SelfSupervised,
+    /// Habitat's -0.01 + (d_prev - d_now) + 2.5 * 1[success] (uses the simulator's distance).
+    Dense,
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Output folder: checkpoints, train.csv, policy.onnx, policy_int8.onnx.
+    #[arg(long, default_value = "runs/keypointrl")]
+    out: PathBuf,
+    /// Continue from the checkpoint in --out (same config; the saved one is used).
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, value_enum, default_value = "keypointrl")]
+    variant: Variant,
+    /// Environment frames to train for.
+    #[arg(long, default_value_t = 1_000_000)]
+    frames: u64,
+    /// Frames of imitation warm-up (oracle actions, DAgger-style mixing) before PPO; 0 = pure PPO.
+    #[arg(long, default_value_t = 0)]
+    bc_frames: u64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Worker threads (each runs its own extractor).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    #[arg(long, default_value_t = 4)]
+    envs_per_worker: usize,
+    /// Steps per environment per update.
+    #[arg(long, default_value_t = 128)]
+    rollout: usize,
+    #[arg(long, default_value_t = 4)]
+    epochs: usize,
+    #[arg(long, default_value_t = 2)]
+    minibatches: usize,
+    #[arg(long, default_value_t = 2.5e-4)]
+    lr: f64,
+    #[arg(long, value_enum, default_value = "self-supervised")]
+    reward: Reward,
+    /// w_match of the self-supervised reward.
+    #[arg(long, default_value_t = 0.1)]
+    w_match: f32,
+    /// r_success of the self-supervised reward.
+    #[arg(long, default_value_t = 10.0)]
+    r_success: f32,
+    /// Episode step limit during training.
+    #[arg(long, default_value_t = 500)]
+    max_steps: u32,
+    #[arg(long, default_value_t = 0.01)]
+    ent_coef: f32,
+    /// Extractor ONNX file the environments observe through (default: the generated XFeat).
+    #[arg(long)]
+    extractor: Option<PathBuf>,
+    /// Save a checkpoint every N updates.
+    #[arg(long, default_value_t = 5)]
+    checkpoint_every: u64,
+    /// No progress bar (log lines instead), e.g. when writing to a file.
+    #[arg(long)]
+    no_progress: bool,
+}
+
+fn main() {
+    if let Err(e) = try_main() {
+        eprintln!("kprl-train: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn try_main() -> Result<()> {
+    // candle's CPU kernels: one thread per process; the workers use the other core.
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    let cli = Cli::parse();
+    match cli.cmd {
+        Some(Cmd::Plot { csv, out }) => kprl::train_plot::plot_success(&csv, &out),
+        Some(Cmd::Export { dir }) => export(&dir),
+        None => train(cli.train),
+    }
+}
+
+fn extractor_path(a: &TrainArgs) -> Result<PathBuf> {
+    match &a.extractor {
+        Some(p) => Ok(p.clone()),
+        None => Ok(kprl::xfeat_files::ensure_xfeat(&kprl::xfeat_files::repo_root())?.0),
+    }
+}
+
+fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
+    let fusion = match a.variant {
+        Variant::Keypointrl => Fusion::Paper,
+        Variant::GlobalOnly => Fusion::GlobalOnly,
+        Variant::LocalOnly => Fusion::LocalOnly,
+        Variant::FixedFusion => Fusion::Fixed,
+    };
+    TrainConfig {
+        arch: PolicyArch::new(global_dim, fusion),
+        env: EnvConfig {
+            reward: match a.reward {
+                Reward::SelfSupervised => RewardKind::SelfSupervised,
+                Reward::Dense => RewardKind::Dense,
+            },
+            reward_cfg: RewardConfig {
+                w_match: a.w_match,
+                r_success: a.r_success,
+            },
+            max_steps: a.max_steps,
+            match_ratio: runtime::features::DEFAULT_RATIO,
+        },
+        seed: a.seed,
+        frames: a.frames,
+        bc_frames: a.bc_frames,
+        workers: a.workers,
+        envs_per_worker: a.envs_per_worker,
+        rollout: a.rollout,
+        epochs: a.epochs,
+        minibatches: a.minibatches,
+        lr: a.lr,
+        lr_final: 0.0,
+        gamma: 0.99,
+        gae_lambda: 0.95,
+        clip: 0.2,
+        value_clip: 0.2,
+        vf_coef: 0.5,
+        ent_coef: a.ent_coef,
+        max_grad_norm: 0.5,
+        adam_eps: 1e-5,
+    }
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    if a.workers == 0 || a.envs_per_worker == 0 || a.rollout == 0 {
+        bail!("--workers, --envs-per-worker and --rollout must be at least 1");
+    }
+    let ex_path = extractor_path(&a)?;
+    let probe = OnnxExtractor::load(&ex_path, &OnnxExtractorConfig::default())
+        .with_context(|| format!("loading the extractor {}", ex_path.display()))?;
+    let global_dim = probe.global_dim();
+    if global_dim == 0 {
+        bail!(
+            "{}: the extractor has no global descriptor output; KeypointRL needs one",
+            ex_path.display()
+        );
+    }
+    drop(probe);
+    let resume = a.resume && a.out.join("train_state.json").exists();
+    let cfg = if resume {
+        let p = a.out.join("train_config.json");
+        let text =
+            std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
+    } else {
+        if a.resume {
+            eprintln!(
+                "kprl-train: no checkpoint in {}; starting fresh",
+                a.out.display()
+            );
+        }
+        config_from_args(&a, global_dim)
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let scenes: Vec<Arc<Scene>> = TRAIN_SCENE_SEEDS
+        .iter()
+        .map(|&s| Arc::new(Scene::generate(s)))
+        .collect();
+    let exp = ex_path.clone();
+    let factory: ExtractorFactory = Arc::new(move || {
+        OnnxExtractor::load(&exp, &OnnxExtractorConfig::default())
+            .map(|e| Box::new(e) as Box<dyn Extractor + Send>)
+            .map_err(|e| e.to_string())
+    });
+    let mut trainer = Trainer::new(
+        cfg.clone(),
+        scenes,
+        factory,
+        resume.then_some(a.out.as_path()),
+    )
+    .map_err(anyhow::Error::msg)?;
+    eprintln!(
+        "kprl-train: {} ({} params), {} envs x {} steps per update, {} frames ({} imitation), reward {:?}, extractor {}{}",
+        cfg.arch.fusion.as_str(),
+        trainer.net.param_count(),
+        cfg.n_envs(),
+        cfg.rollout,
+        cfg.frames,
+        cfg.bc_frames,
+        cfg.env.reward,
+        ex_path.display(),
+        if resume {
+            format!(", resumed at {} frames", trainer.state.frames)
+        } else {
+            String::new()
+        }
+    );
+    let csv_path = a.out.join("train.csv");
+    let mut csv = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&csv_path)
+        .with_context(|| format!("opening {}", csv_path.display()))?;
+    if !resume {
+        csv.set_len(0)?;
+        writeln!(csv, "{}", UpdateStats::CSV_HEADER)?;
+    }
+    let bar = if a.no_progress {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(cfg.frames);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} frames {msg} (eta {eta})",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        b.set_position(trainer.state.frames);
+        b
+    };
+    while !trainer.done() {
+        let s = trainer.update().map_err(anyhow::Error::msg)?;
+        writeln!(csv, "{}", s.csv_row())?;
+        csv.flush()?;
+        let msg = format!(
+            "{} {:.0} fps, SR {:.2} SPL {:.2} ret {:.2} ({} eps)",
+            s.phase, s.fps, s.success_rate, s.spl, s.mean_return, s.episodes
+        );
+        bar.set_position(s.frames);
+        bar.set_message(msg.clone());
+        if a.no_progress {
+            eprintln!(
+                "update {} frames {} {msg} [rollout {:.1} s, optimise {:.1} s]",
+                s.update, s.frames, s.rollout_s, s.optimise_s
+            );
+        }
+        if s.update % a.checkpoint_every.max(1) == 0 || trainer.done() {
+            trainer
+                .save_checkpoint(&a.out)
+                .map_err(anyhow::Error::msg)?;
+        }
+    }
+    bar.finish();
+    trainer
+        .save_checkpoint(&a.out)
+        .map_err(anyhow::Error::msg)?;
+    export(&a.out)?;
+    kprl::train_plot::plot_success(&[csv_path], &a.out.join("training_curve.png"))?;
+    Ok(())
+}
+
+/// Writes `<dir>/policy.onnx` and `<dir>/policy_int8.onnx` from the checkpoint in `dir`.
+fn export(dir: &Path) -> Result<()> {
+    let p = dir.join("train_config.json");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let cfg: TrainConfig =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+    let st = dir.join("train_state.json");
+    let state: sim_backend::train::ppo::TrainState = serde_json::from_str(
+        &std::fs::read_to_string(&st).with_context(|| format!("reading {}", st.display()))?,
+    )?;
+    let training = format!(
+        "kprl-train {} frames ({} imitation), seed {}, reward {:?} (w_match {}, r_success {}), {} envs, rollout {}",
+        state.frames,
+        cfg.bc_frames,
+        cfg.seed,
+        cfg.env.reward,
+        cfg.env.reward_cfg.w_match,
+        cfg.env.reward_cfg.r_success,
+        cfg.n_envs(),
+        cfg.rollout
+    );
+    let (f32_path, int8_path) = (dir.join("policy.onnx"), dir.join("policy_int8.onnx"));
+    models::policy::export_policy_files(
+        &cfg.arch,
+        &dir.join("policy.safetensors"),
+        &f32_path,
+        &int8_path,
+        cfg.arch.fusion.as_str(),
+        &training,
+    )
+    .with_context(|| format!("exporting {}", dir.display()))?;
+    eprintln!(
+        "kprl-train: wrote {} and {}",
+        f32_path.display(),
+        int8_path.display()
+    );
+    Ok(())
+}

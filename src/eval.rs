@@ -1,0 +1,316 @@
+//! Evaluation on fixed held-out episodes through the same code `kprl-run --backend sim`
+//! uses: the config's extractor and policy (built by [`crate::wiring`]) in the runtime's
+//! [`ControlLoop`], driving the simulator. Only the clock differs: a simulated clock, so
+//! results do not depend on how loaded the machine is.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::{Context as _, Result};
+use runtime::clock::SimClock;
+use runtime::config::Config;
+use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, StepRecord};
+use runtime::features::RewardConfig;
+use runtime::msg::Frame;
+use sim_backend::{Episode, Scene, SimBackend, SimConfig};
+
+use crate::wiring;
+
+/// How an episode decides it is over.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Arrival {
+    /// The simulator's success oracle (the paper's protocol).
+    Oracle,
+    /// The robot's own rule: stop at `n_match >= min_matches`.
+    SelfStop { min_matches: usize },
+}
+
+/// One row of the table: an algorithm (extractor + policy) under one arrival rule.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalSpec {
+    pub algorithm: String,
+    pub extractor: String,
+    pub policy: String,
+    pub arrival: Arrival,
+}
+
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct EpisodeEval {
+    pub id: u64,
+    pub scene: u64,
+    pub success: bool,
+    pub spl: f64,
+    pub steps: u32,
+    pub ret: f64,
+}
+
+/// Steps where the keypoint stop rule fired vs where the oracle said success.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct DetectorCounts {
+    pub true_pos: u64,
+    pub false_pos: u64,
+    pub false_neg: u64,
+    pub true_neg: u64,
+}
+
+impl DetectorCounts {
+    pub fn precision(&self) -> f64 {
+        let d = self.true_pos + self.false_pos;
+        if d == 0 {
+            0.0
+        } else {
+            self.true_pos as f64 / d as f64
+        }
+    }
+    pub fn recall(&self) -> f64 {
+        let d = self.true_pos + self.false_neg;
+        if d == 0 {
+            0.0
+        } else {
+            self.true_pos as f64 / d as f64
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalResult {
+    pub spec: EvalSpec,
+    pub episodes: Vec<EpisodeEval>,
+    pub success_rate: f64,
+    pub spl: f64,
+    pub average_return: f64,
+    pub mean_steps: f64,
+    /// The `n_match >= min` rule judged on every step of the oracle run.
+    pub detector: Option<DetectorCounts>,
+    pub detector_min_matches: usize,
+    pub extractor_name: String,
+    pub policy_name: String,
+}
+
+/// Oracle arrival that also scores the keypoint stop rule on every step.
+struct Judge<'a> {
+    sim: &'a SimBackend,
+    arrival: Arrival,
+    detector_min: usize,
+    counts: DetectorCounts,
+    n_first: Option<usize>,
+    n_last: usize,
+}
+
+impl ArrivalCheck for Judge<'_> {
+    fn arrived(&mut self, r: &StepRecord) -> bool {
+        self.n_first.get_or_insert(r.n_match);
+        self.n_last = r.n_match;
+        let truth = self.sim.is_success();
+        let fired = r.n_match >= self.detector_min;
+        match (fired, truth) {
+            (true, true) => self.counts.true_pos += 1,
+            (true, false) => self.counts.false_pos += 1,
+            (false, true) => self.counts.false_neg += 1,
+            (false, false) => self.counts.true_neg += 1,
+        }
+        match self.arrival {
+            Arrival::Oracle => truth,
+            Arrival::SelfStop { min_matches } => r.n_match >= min_matches,
+        }
+    }
+}
+
+fn scene_for(seed: u64) -> Scene {
+    if seed == sim_backend::scene::DEFAULT_SCENE_SEED {
+        Scene::default_scene()
+    } else {
+        Scene::generate(seed)
+    }
+}
+
+/// Runs `episodes` (indices `start, start + stride, ...`) for `spec`.
+fn run_share(
+    spec: &EvalSpec,
+    base_cfg: &Config,
+    episodes: &[Episode],
+    start: usize,
+    stride: usize,
+    reward: RewardConfig,
+    detector_min: usize,
+) -> Result<(Vec<EpisodeEval>, DetectorCounts, String, String)> {
+    let mut cfg = base_cfg.clone();
+    cfg.models.extractor = spec.extractor.clone();
+    cfg.models.policy = spec.policy.clone();
+    let extractor = wiring::build_extractor(&cfg)?;
+    let policy = wiring::build_policy(&cfg, extractor.global_dim())?;
+    let names = (extractor.name().to_string(), policy.name().to_string());
+    let (w, h) = extractor.input_size();
+    let sim_cfg = SimConfig {
+        width: w,
+        height: h,
+        noise: true,
+        seed: 0,
+        ..SimConfig::default()
+    };
+    let clock = SimClock::new();
+    let mk = |seed: u64| {
+        SimBackend::with_clock(scene_for(seed), sim_cfg.clone(), Arc::new(clock.clone()))
+    };
+    let mine: Vec<&Episode> = episodes.iter().skip(start).step_by(stride).collect();
+    let Some(first) = mine.first() else {
+        return Ok((Vec::new(), DetectorCounts::default(), names.0, names.1));
+    };
+    let mut sim = mk(first.scene_seed);
+    let mut lp = ControlLoop::new(
+        sim.camera(),
+        sim.base(),
+        clock.clone(),
+        extractor,
+        policy,
+        LoopConfig::from_config(&cfg),
+        Arc::new(AtomicBool::new(false)),
+    )
+    .context("building the control loop")?;
+    let mut goal = Frame::new(w, h);
+    let mut out = Vec::with_capacity(mine.len());
+    let mut counts = DetectorCounts::default();
+    for ep in mine {
+        if ep.scene_seed != sim.scene().seed {
+            sim = mk(ep.scene_seed);
+            lp.camera = sim.camera();
+            lp.base = sim.base();
+        }
+        sim.set_episode(ep)?;
+        sim.render_goal(&mut goal)?;
+        let mut judge = Judge {
+            sim: &sim,
+            arrival: spec.arrival,
+            detector_min,
+            counts: DetectorCounts::default(),
+            n_first: None,
+            n_last: 0,
+        };
+        let report = lp
+            .run_episode(&goal, &mut judge)
+            .with_context(|| format!("episode {} (scene {})", ep.id, ep.scene_seed))?;
+        let outcome = sim.outcome()?;
+        let c = judge.counts;
+        counts.true_pos += c.true_pos;
+        counts.false_pos += c.false_pos;
+        counts.false_neg += c.false_neg;
+        counts.true_neg += c.true_neg;
+        let dn = judge.n_last as f64 - judge.n_first.unwrap_or(0) as f64;
+        out.push(EpisodeEval {
+            id: ep.id,
+            scene: ep.scene_seed,
+            success: outcome.success,
+            spl: outcome.spl(),
+            steps: report.steps,
+            ret: reward.w_match as f64 * dn
+                + if outcome.success {
+                    reward.r_success as f64
+                } else {
+                    0.0
+                },
+        });
+    }
+    Ok((out, counts, names.0, names.1))
+}
+
+/// Evaluates `spec` on `episodes` with `threads` worker threads.
+pub fn evaluate(
+    spec: &EvalSpec,
+    cfg: &Config,
+    episodes: &[Episode],
+    threads: usize,
+    reward: RewardConfig,
+) -> Result<EvalResult> {
+    let threads = threads.clamp(1, episodes.len().max(1));
+    let detector_min = cfg.control.arrival_min_matches as usize;
+    let shares: Vec<Result<(Vec<EpisodeEval>, DetectorCounts, String, String)>> =
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads)
+                .map(|k| {
+                    s.spawn(move || {
+                        run_share(spec, cfg, episodes, k, threads, reward, detector_min)
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
+                })
+                .collect()
+        });
+    let mut eps = Vec::with_capacity(episodes.len());
+    let mut counts = DetectorCounts::default();
+    let mut names = (String::new(), String::new());
+    for s in shares {
+        let (e, c, en, pn) = s?;
+        eps.extend(e);
+        counts.true_pos += c.true_pos;
+        counts.false_pos += c.false_pos;
+        counts.false_neg += c.false_neg;
+        counts.true_neg += c.true_neg;
+        names = (en, pn);
+    }
+    eps.sort_by_key(|e| e.id);
+    let n = eps.len().max(1) as f64;
+    Ok(EvalResult {
+        success_rate: eps.iter().filter(|e| e.success).count() as f64 / n,
+        spl: eps.iter().map(|e| e.spl).sum::<f64>() / n,
+        average_return: eps.iter().map(|e| e.ret).sum::<f64>() / n,
+        mean_steps: eps.iter().map(|e| e.steps as f64).sum::<f64>() / n,
+        detector: (spec.arrival == Arrival::Oracle).then_some(counts),
+        detector_min_matches: detector_min,
+        spec: spec.clone(),
+        episodes: eps,
+        extractor_name: names.0,
+        policy_name: names.1,
+    })
+}
+
+/// The paper's Table I columns as Markdown.
+pub fn markdown_table(results: &[EvalResult]) -> String {
+    let mut s = String::from(
+        "| algorithm | extractor | policy | arrival | episodes | average return | success rate | SPL | mean steps |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in results {
+        let arrival = match r.spec.arrival {
+            Arrival::Oracle => "oracle".to_string(),
+            Arrival::SelfStop { min_matches } => format!("self-stop (n_match >= {min_matches})"),
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {:.4} | {:.4} | {:.4} | {:.1} |\n",
+            r.spec.algorithm,
+            r.extractor_name,
+            r.policy_name,
+            arrival,
+            r.episodes.len(),
+            r.average_return,
+            r.success_rate,
+            r.spl,
+            r.mean_steps
+        ));
+    }
+    let det: Vec<&EvalResult> = results.iter().filter(|r| r.detector.is_some()).collect();
+    if !det.is_empty() {
+        s.push_str(
+            "\nArrival detector (n_match >= min) judged on every step of the oracle runs:\n\n\
+             | algorithm | policy | min matches | precision | recall | steps judged |\n|---|---|---|---|---|---|\n",
+        );
+        for r in det {
+            let c = r.detector.unwrap_or_default();
+            s.push_str(&format!(
+                "| {} | {} | {} | {:.3} | {:.3} | {} |\n",
+                r.spec.algorithm,
+                r.policy_name,
+                r.detector_min_matches,
+                c.precision(),
+                c.recall(),
+                c.true_pos + c.false_pos + c.false_neg + c.true_neg
+            ));
+        }
+    }
+    s
+}

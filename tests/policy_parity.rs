@@ -1,0 +1,296 @@
+//! The exported ONNX policy computes what the trainer's network computes.
+//!
+//! A network with random weights (candle, `sim_backend::train::Net`) is saved as
+//! safetensors, exported by `models::policy` and run step by step by the runtime's
+//! `OnnxPolicy` (tract) on random inputs with an episode reset in the middle; the trainer's
+//! forward runs the same steps both one at a time and as one BPTT sequence (the path PPO
+//! trains through). Also: the int8 export stays close, and wrong files are refused.
+
+use runtime::features::{MatchSet, MATCH_FEATURE_DIM, MAX_KEYPOINTS};
+use runtime::onnx_policy::{OnnxPolicy, PolicyLoadError};
+use runtime::policy::{Policy, PolicyInput, PolicyOutput};
+use runtime::policy_arch::{Fusion, PolicyArch};
+use sim_backend::rng::Rng;
+use sim_backend::train::{Net, SeqInput};
+use std::path::PathBuf;
+
+const G: usize = 64;
+const STEPS: usize = 24;
+const RESET_AT: usize = 11;
+
+struct Step {
+    rows: Vec<f32>,
+    mask: Vec<f32>,
+    globals: Vec<f32>,
+    w: f32,
+    keep: f32,
+}
+
+fn random_steps(seed: u64) -> Vec<Step> {
+    let mut rng = Rng::new(seed);
+    (0..STEPS)
+        .map(|t| {
+            let n_match = rng.index(MAX_KEYPOINTS + 1);
+            let mut rows = vec![0.0f32; MAX_KEYPOINTS * MATCH_FEATURE_DIM];
+            let mut mask = vec![0.0f32; MAX_KEYPOINTS];
+            for r in 0..n_match {
+                for c in 0..MATCH_FEATURE_DIM {
+                    rows[r * MATCH_FEATURE_DIM + c] = rng.range_f32(-1.0, 1.0);
+                }
+                mask[r] = 1.0;
+            }
+            let mut globals: Vec<f32> = (0..2 * G).map(|_| rng.range_f32(-1.0, 1.0)).collect();
+            for half in globals.chunks_mut(G) {
+                let n = half.iter().map(|v| v * v).sum::<f32>().sqrt();
+                half.iter_mut().for_each(|v| *v /= n);
+            }
+            Step {
+                rows,
+                mask,
+                globals,
+                w: rng.range_f32(0.0, 1.0),
+                keep: if t == 0 || t == RESET_AT { 0.0 } else { 1.0 },
+            }
+        })
+        .collect()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("policy_parity");
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+fn export(net: &Net, stem: &str) -> (PathBuf, PathBuf) {
+    let st = tmp(&format!("{stem}.safetensors"));
+    net.save(&st).unwrap();
+    let (f, q) = (
+        tmp(&format!("{stem}.onnx")),
+        tmp(&format!("{stem}_int8.onnx")),
+    );
+    models::policy::export_policy_files(&net.arch, &st, &f, &q, stem, "test").unwrap();
+    (f, q)
+}
+
+/// Trainer outputs step by step: (logits, value) per step.
+fn trainer_steps(net: &Net, steps: &[Step]) -> Vec<([f32; 3], f32)> {
+    let mut h = net.zero_state(1).unwrap();
+    steps
+        .iter()
+        .map(|s| {
+            let x =
+                SeqInput::from_host(1, 1, 2 * G, &s.rows, &s.mask, &s.globals, &[s.w], &[s.keep])
+                    .unwrap();
+            let o = net.forward(&x, &h).unwrap();
+            h = o.state;
+            let l: Vec<f32> = o.logits.flatten_all().unwrap().to_vec1().unwrap();
+            let v: Vec<f32> = o.values.to_vec1().unwrap();
+            ([l[0], l[1], l[2]], v[0])
+        })
+        .collect()
+}
+
+/// Trainer outputs as one sequence (BPTT path).
+fn trainer_sequence(net: &Net, steps: &[Step]) -> Vec<([f32; 3], f32)> {
+    let cat = |f: &dyn Fn(&Step) -> Vec<f32>| steps.iter().flat_map(f).collect::<Vec<f32>>();
+    let x = SeqInput::from_host(
+        steps.len(),
+        1,
+        2 * G,
+        &cat(&|s| s.rows.clone()),
+        &cat(&|s| s.mask.clone()),
+        &cat(&|s| s.globals.clone()),
+        &cat(&|s| vec![s.w]),
+        &cat(&|s| vec![s.keep]),
+    )
+    .unwrap();
+    let o = net.forward(&x, &net.zero_state(1).unwrap()).unwrap();
+    let l: Vec<Vec<f32>> = o.logits.to_vec2().unwrap();
+    let v: Vec<f32> = o.values.to_vec1().unwrap();
+    l.iter()
+        .zip(v)
+        .map(|(l, v)| ([l[0], l[1], l[2]], v))
+        .collect()
+}
+
+fn runtime_steps(policy: &mut OnnxPolicy, steps: &[Step]) -> Vec<([f32; 3], f32)> {
+    let mut ms = MatchSet::default();
+    steps
+        .iter()
+        .map(|s| {
+            if s.keep == 0.0 {
+                policy.reset();
+            }
+            for r in 0..MAX_KEYPOINTS {
+                ms.rows[r]
+                    .copy_from_slice(&s.rows[r * MATCH_FEATURE_DIM..(r + 1) * MATCH_FEATURE_DIM]);
+            }
+            ms.mask.copy_from_slice(&s.mask);
+            let input = PolicyInput {
+                matches: &ms,
+                g_obs: &s.globals[..G],
+                g_goal: &s.globals[G..],
+                w_global: s.w,
+            };
+            let mut out = PolicyOutput::default();
+            policy.step(&input, &mut out).unwrap();
+            (out.logits, out.value)
+        })
+        .collect()
+}
+
+fn max_diff(a: &[([f32; 3], f32)], b: &[([f32; 3], f32)]) -> f32 {
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| {
+            (0..3)
+                .map(move |i| (x.0[i] - y.0[i]).abs())
+                .chain(std::iter::once((x.1 - y.1).abs()))
+        })
+        .fold(0.0, f32::max)
+}
+
+fn spread(a: &[([f32; 3], f32)]) -> f32 {
+    // How much the outputs vary at all (so "equal" is not "all zero").
+    let l0: Vec<f32> = a.iter().map(|x| x.0[0] - x.0[1]).collect();
+    l0.iter().cloned().fold(f32::NEG_INFINITY, f32::max)
+        - l0.iter().cloned().fold(f32::INFINITY, f32::min)
+}
+
+#[test]
+fn onnx_policy_matches_the_trainer_forward() {
+    for fusion in [Fusion::Paper, Fusion::GlobalOnly] {
+        let arch = PolicyArch::new(G, fusion);
+        let mut net = Net::new(arch, 7).unwrap();
+        // Larger weights than the init so the outputs vary visibly.
+        for (_, v) in net.vars() {
+            let t = (v.as_tensor() * 4.0).unwrap();
+            v.set(&t).unwrap();
+        }
+        let _ = &mut net;
+        let (f32_file, int8_file) = export(&net, fusion.as_str());
+        let steps = random_steps(3);
+        let a = trainer_steps(&net, &steps);
+        let s = trainer_sequence(&net, &steps);
+        let mut p = OnnxPolicy::load(&f32_file, G).unwrap();
+        let b = runtime_steps(&mut p, &steps);
+        let d_seq = max_diff(&a, &s);
+        let d_rt = max_diff(&a, &b);
+        eprintln!(
+            "{}: trainer step vs sequence {d_seq:.2e}, trainer vs tract {d_rt:.2e}, logit spread {:.3}",
+            fusion.as_str(),
+            spread(&a)
+        );
+        assert!(
+            spread(&a) > 0.05,
+            "outputs barely vary; the check would be vacuous"
+        );
+        assert!(
+            d_seq < 1e-4,
+            "BPTT sequence differs from step-by-step: {d_seq}"
+        );
+        assert!(
+            d_rt < 1e-4,
+            "tract's ONNX policy differs from the trainer: {d_rt}"
+        );
+
+        // int8 weights: close, and the same greedy action on almost every step.
+        let mut q = OnnxPolicy::load(&int8_file, G).unwrap();
+        let c = runtime_steps(&mut q, &steps);
+        let d_q = max_diff(&a, &c);
+        let argmax = |x: &[f32; 3]| (0..3).fold(0, |b, i| if x[i] > x[b] { i } else { b });
+        let agree = a
+            .iter()
+            .zip(&c)
+            .filter(|(x, y)| argmax(&x.0) == argmax(&y.0))
+            .count();
+        eprintln!(
+            "{}: int8 max diff {d_q:.3e}, greedy agreement {agree}/{STEPS}",
+            fusion.as_str()
+        );
+        assert!(
+            d_q < 0.1 * spread(&a).max(1.0),
+            "int8 policy too far from f32: {d_q}"
+        );
+        assert!(
+            agree >= STEPS - 2,
+            "int8 greedy actions disagree on {} steps",
+            STEPS - agree
+        );
+    }
+}
+
+#[test]
+fn perturbed_weights_are_detected() {
+    // Negative control for the parity check: one changed GRU bias must show up.
+    let net = Net::new(PolicyArch::new(G, Fusion::Paper), 9).unwrap();
+    let (f, _) = export(&net, "control");
+    let steps = random_steps(4);
+    let a = trainer_steps(&net, &steps);
+    for (name, v) in net.vars() {
+        if name == runtime::policy_arch::names::CORE_GRU_B_HH {
+            v.set(&(v.as_tensor() + 0.5).unwrap()).unwrap();
+        }
+    }
+    let b = trainer_steps(&net, &steps);
+    let mut p = OnnxPolicy::load(&f, G).unwrap();
+    let c = runtime_steps(&mut p, &steps);
+    assert!(max_diff(&a, &c) < 1e-4);
+    assert!(max_diff(&b, &c) > 1e-3, "a changed bias went unnoticed");
+}
+
+#[test]
+fn policy_with_the_wrong_input_size_is_refused() {
+    let net = Net::new(PolicyArch::new(G, Fusion::Paper), 5).unwrap();
+    let (f, _) = export(&net, "sizes");
+    // Policy trained for 64-d global descriptors, extractor gives 2048-d.
+    let e = OnnxPolicy::load(&f, 2048).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            PolicyLoadError::GlobalDim {
+                policy: 64,
+                extractor: 2048,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    assert!(e.to_string().contains("2048"), "{e}");
+
+    // A file whose `matches` input is [1, 32, 8] instead of [1, 48, 8].
+    let st = tmp("sizes.safetensors");
+    let w = models::policy::read_safetensors(&st).unwrap();
+    let mut m = models::policy::policy_model(&net.arch, &w, false, "bad", "test").unwrap();
+    let g = m.graph.as_mut().unwrap();
+    g.input[0] = models::onnx::value_info("matches", &[1, 32, 8]);
+    let bad = tmp("bad_matches.onnx");
+    std::fs::write(&bad, models::onnx::encode(&m)).unwrap();
+    let e = OnnxPolicy::load(&bad, G).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(
+            e,
+            PolicyLoadError::Shape {
+                name: "matches",
+                ..
+            }
+        ),
+        "{msg}"
+    );
+    assert!(msg.contains("[1, 48, 8]") && msg.contains("32"), "{msg}");
+
+    // An extractor-contract file (or anything without the policy contract) is refused too.
+    let mut m2 = models::policy::policy_model(&net.arch, &w, false, "bad", "test").unwrap();
+    m2.metadata_props.retain(|p| p.key != "kprl.contract");
+    let nometa = tmp("no_contract.onnx");
+    std::fs::write(&nometa, models::onnx::encode(&m2)).unwrap();
+    let e = OnnxPolicy::load(&nometa, G).unwrap_err();
+    assert!(e.to_string().contains("kprl.contract"), "{e}");
+
+    // Not an ONNX file at all.
+    let junk = tmp("junk.onnx");
+    std::fs::write(&junk, b"not a model").unwrap();
+    let e = OnnxPolicy::load(&junk, G).unwrap_err();
+    assert!(e.to_string().contains("junk.onnx"), "{e}");
+}
