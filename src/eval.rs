@@ -125,6 +125,9 @@ fn scene_for(seed: u64) -> Scene {
     }
 }
 
+/// One thread's episodes, detector counts, extractor and policy names.
+type Share = (Vec<EpisodeEval>, DetectorCounts, String, String);
+
 /// Runs `episodes` (indices `start, start + stride, ...`) for `spec`.
 fn run_share(
     spec: &EvalSpec,
@@ -134,7 +137,7 @@ fn run_share(
     stride: usize,
     reward: RewardConfig,
     detector_min: usize,
-) -> Result<(Vec<EpisodeEval>, DetectorCounts, String, String)> {
+) -> Result<Share> {
     let mut cfg = base_cfg.clone();
     cfg.models.extractor = spec.extractor.clone();
     cfg.models.policy = spec.policy.clone();
@@ -224,23 +227,20 @@ pub fn evaluate(
 ) -> Result<EvalResult> {
     let threads = threads.clamp(1, episodes.len().max(1));
     let detector_min = cfg.control.arrival_min_matches as usize;
-    let shares: Vec<Result<(Vec<EpisodeEval>, DetectorCounts, String, String)>> =
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..threads)
-                .map(|k| {
-                    s.spawn(move || {
-                        run_share(spec, cfg, episodes, k, threads, reward, detector_min)
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join()
-                        .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
-                })
-                .collect()
-        });
+    let shares: Vec<Result<Share>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|k| {
+                s.spawn(move || run_share(spec, cfg, episodes, k, threads, reward, detector_min))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation thread panicked")))
+            })
+            .collect()
+    });
     let mut eps = Vec::with_capacity(episodes.len());
     let mut counts = DetectorCounts::default();
     let mut names = (String::new(), String::new());

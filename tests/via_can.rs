@@ -165,6 +165,10 @@ fn the_bus_carries_velocity_setpoints_for_both_axes_and_ends_with_stops() {
 fn kprl_run_via_can_runs_an_episode_to_completion() {
     let o = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
         .args([
+            "--extractor",
+            "builtin:patch",
+            "--policy",
+            "builtin:servo",
             "--backend",
             "sim",
             "--via-can",

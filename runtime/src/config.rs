@@ -87,10 +87,12 @@ pub struct CanConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelsConfig {
-    /// Extractor: a path to an ONNX file meeting the extractor contract, or
-    /// `builtin:patch` (the placeholder patch extractor, until the ONNX extractor is built).
+    /// Extractor: `xfeat` (default) / `xfeat-int8` (the XFeat files generated in
+    /// `models/generated/`), a path to an ONNX file meeting the extractor contract, or
+    /// `builtin:patch` (the placeholder patch extractor).
     pub extractor: String,
-    /// Policy: a path to an ONNX policy file, or `builtin:servo` (the placeholder policy).
+    /// Policy: `keypointrl` (default) / `keypointrl-int8` (the trained policy shipped in
+    /// `models/policy/`), a path to an ONNX policy file, or `builtin:servo` (placeholder).
     pub policy: String,
     /// Model input size; camera frames are resized to it.
     pub input_width: i64,
@@ -156,8 +158,8 @@ impl Default for CanConfig {
 impl Default for ModelsConfig {
     fn default() -> Self {
         ModelsConfig {
-            extractor: "builtin:patch".into(),
-            policy: "builtin:servo".into(),
+            extractor: "xfeat".into(),
+            policy: "keypointrl".into(),
             input_width: 160,
             input_height: 120,
         }
@@ -293,10 +295,16 @@ impl Config {
         );
         let m = &self.models;
         if m.extractor.is_empty() {
-            p.push("models.extractor is empty: give an ONNX path or \"builtin:patch\"".into());
+            p.push(
+                "models.extractor is empty: give \"xfeat\", an ONNX path or \"builtin:patch\""
+                    .into(),
+            );
         }
         if m.policy.is_empty() {
-            p.push("models.policy is empty: give an ONNX path or \"builtin:servo\"".into());
+            p.push(
+                "models.policy is empty: give \"keypointrl\", an ONNX path or \"builtin:servo\""
+                    .into(),
+            );
         }
         range_i(&mut p, "models.input_width", m.input_width, 32, 1024, "px");
         range_i(

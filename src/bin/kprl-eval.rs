@@ -31,9 +31,10 @@ struct Cli {
     /// Extractor for every row ("xfeat", "xfeat-int8", a path, "builtin:patch").
     #[arg(long, default_value = "xfeat")]
     extractor: String,
-    /// Also run every algorithm with self-decided stopping (n_match >= control.arrival_min_matches).
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    self_stop: bool,
+    /// Arrival rule: the simulator's success oracle (the paper's protocol), self-decided
+    /// stopping (n_match >= control.arrival_min_matches, as on a robot), or both.
+    #[arg(long, value_enum, default_value = "both")]
+    arrival: ArrivalArg,
     /// Robot config (TOML) for the loop settings.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -47,6 +48,13 @@ struct Cli {
     w_match: f32,
     #[arg(long, default_value_t = 10.0)]
     r_success: f32,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum ArrivalArg {
+    Oracle,
+    SelfStop,
+    Both,
 }
 
 fn main() {
@@ -95,12 +103,14 @@ fn try_main() -> Result<()> {
         r_success: cli.r_success,
     };
     let mut results = Vec::new();
-    let mut arrivals = vec![Arrival::Oracle];
-    if cli.self_stop {
-        arrivals.push(Arrival::SelfStop {
-            min_matches: cfg.control.arrival_min_matches as usize,
-        });
-    }
+    let self_stop = Arrival::SelfStop {
+        min_matches: cfg.control.arrival_min_matches as usize,
+    };
+    let arrivals = match cli.arrival {
+        ArrivalArg::Oracle => vec![Arrival::Oracle],
+        ArrivalArg::SelfStop => vec![self_stop],
+        ArrivalArg::Both => vec![Arrival::Oracle, self_stop],
+    };
     for arrival in arrivals {
         for (name, policy) in &algos {
             let spec = EvalSpec {

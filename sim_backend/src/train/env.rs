@@ -190,13 +190,13 @@ impl<E: Extractor> Worker<E> {
 
     /// First observations of fresh episodes in every slot.
     pub fn reset_all(&mut self, out: &mut [Obs]) -> Result<(), String> {
-        for i in 0..self.slots.len() {
+        for (i, o) in out.iter_mut().enumerate().take(self.slots.len()) {
             self.reset_slot(i)?;
-            self.observe(i, &mut out[i])?;
-            self.slots[i].n_prev = out[i].n_match;
-            out[i].reward = 0.0;
-            out[i].done = false;
-            out[i].finished = None;
+            self.observe(i, o)?;
+            self.slots[i].n_prev = o.n_match;
+            o.reward = 0.0;
+            o.done = false;
+            o.finished = None;
         }
         Ok(())
     }

@@ -435,11 +435,11 @@ impl Trainer {
         // GAE.
         let mut adv = vec![0.0f32; rows];
         let mut ret = vec![0.0f32; rows];
-        for b in 0..n {
+        for (b, &boot_v) in boot.iter().enumerate().take(n) {
             let mut gae = 0.0f32;
             for t in (0..t_len).rev() {
                 let r = t * n + b;
-                let next_v = if t + 1 < t_len { b_val[r + n] } else { boot[b] };
+                let next_v = if t + 1 < t_len { b_val[r + n] } else { boot_v };
                 let nonterminal = 1.0 - b_done[r];
                 let delta = b_rew[r] + c.gamma * next_v * nonterminal - b_val[r];
                 gae = delta + c.gamma * c.gae_lambda * nonterminal * gae;

@@ -1,0 +1,155 @@
+//! Smoke version of training (CI): a few thousand frames of the real trainer — worker
+//! threads, simulator, the runtime's matching, imitation warm-up then PPO — on the fast
+//! placeholder extractor. Asserts learning happens, runs are deterministic, checkpoints
+//! resume, and the result exports to an ONNX policy the runtime runs.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use runtime::features::RewardConfig;
+use runtime::onnx_policy::OnnxPolicy;
+use runtime::perception::Extractor;
+use runtime::placeholder::PatchExtractor;
+use runtime::policy_arch::{Fusion, PolicyArch};
+use sim_backend::train::ppo::ExtractorFactory;
+use sim_backend::train::{EnvConfig, RewardKind, TrainConfig, Trainer};
+use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
+
+fn factory() -> ExtractorFactory {
+    Arc::new(|| Ok(Box::new(PatchExtractor::new(160, 120)) as Box<dyn Extractor + Send>))
+}
+
+fn config(frames: u64, bc_frames: u64) -> TrainConfig {
+    let gdim = PatchExtractor::new(160, 120).global_dim();
+    TrainConfig {
+        arch: PolicyArch::new(gdim, Fusion::Paper),
+        env: EnvConfig {
+            reward: RewardKind::SelfSupervised,
+            reward_cfg: RewardConfig {
+                w_match: 0.1,
+                r_success: 10.0,
+            },
+            max_steps: 200,
+            match_ratio: 0.8,
+        },
+        seed: 3,
+        frames,
+        bc_frames,
+        workers: 2,
+        envs_per_worker: 2,
+        rollout: 64,
+        epochs: 2,
+        minibatches: 2,
+        lr: 1e-3,
+        lr_final: 1e-3,
+        gamma: 0.99,
+        gae_lambda: 0.95,
+        clip: 0.2,
+        value_clip: 0.2,
+        vf_coef: 0.5,
+        ent_coef: 0.01,
+        max_grad_norm: 0.5,
+        adam_eps: 1e-5,
+    }
+}
+
+fn scenes() -> Vec<Arc<Scene>> {
+    TRAIN_SCENE_SEEDS[..2]
+        .iter()
+        .map(|&s| Arc::new(Scene::generate(s)))
+        .collect()
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("train_smoke")
+        .join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn imitation_then_ppo_learns_checkpoints_resume_and_export() {
+    // 16 updates x 256 frames = 4096 frames: 12 of imitation, 4 of PPO.
+    let cfg = config(4096, 3072);
+    let mut t = Trainer::new(cfg.clone(), scenes(), factory(), None).unwrap();
+    let mut stats = Vec::new();
+    while !t.done() {
+        stats.push(t.update().unwrap());
+    }
+    assert_eq!(t.state.frames, 4096);
+    let bc: Vec<f64> = stats
+        .iter()
+        .filter(|s| s.phase == "imitation")
+        .map(|s| s.bc_loss)
+        .collect();
+    let ppo: Vec<_> = stats.iter().filter(|s| s.phase == "ppo").collect();
+    assert_eq!((bc.len(), ppo.len()), (12, 4));
+    eprintln!("imitation loss per update: {bc:.3?}");
+    // Cross-entropy to the expert starts near ln 3 = 1.10 (near-uniform actor) and must fall.
+    assert!(bc[0] > 0.9, "initial imitation loss {:.3}", bc[0]);
+    let late = bc[bc.len() - 3..].iter().sum::<f64>() / 3.0;
+    assert!(
+        late < bc[0] - 0.15,
+        "imitation did not learn: {:.3} -> {late:.3}",
+        bc[0]
+    );
+    for s in &ppo {
+        assert!(s.policy_loss.is_finite() && s.value_loss.is_finite() && s.entropy > 0.0);
+        assert!(s.grad_norm > 0.0);
+    }
+    assert!(t.state.episodes > 0, "no episode finished in 4096 frames");
+
+    // Checkpoint, resume: counters and weights come back, training continues.
+    let d = dir("resume");
+    t.save_checkpoint(&d).unwrap();
+    let mut cfg2 = cfg.clone();
+    cfg2.frames = 4096 + 256;
+    let mut r = Trainer::new(cfg2, scenes(), factory(), Some(&d)).unwrap();
+    assert_eq!(r.state.frames, 4096);
+    assert_eq!(r.state.update, t.state.update);
+    for ((n1, v1), (n2, v2)) in t.net.vars().iter().zip(r.net.vars()) {
+        assert_eq!(*n1, n2);
+        let a: Vec<f32> = v1.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = v2.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, b, "{n1} not restored");
+    }
+    r.update().unwrap();
+    assert_eq!(r.state.frames, 4096 + 256);
+
+    // Export and run in the runtime.
+    let st = d.join("policy.safetensors");
+    let (f, q) = (d.join("p.onnx"), d.join("p_int8.onnx"));
+    models::policy::export_policy_files(&cfg.arch, &st, &f, &q, "smoke", "train_smoke").unwrap();
+    let p = OnnxPolicy::load(&f, cfg.arch.global_dim).unwrap();
+    assert_eq!(p.state_dim(), cfg.arch.state_dim());
+    OnnxPolicy::load(&q, cfg.arch.global_dim).unwrap();
+}
+
+#[test]
+fn training_is_deterministic_given_the_seed() {
+    let run = || {
+        let mut t = Trainer::new(config(512, 256), scenes(), factory(), None).unwrap();
+        let mut s = Vec::new();
+        while !t.done() {
+            s.push(t.update().unwrap());
+        }
+        let w: Vec<f32> = t.net.vars()[0]
+            .1
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        (
+            s.iter()
+                .map(|u| (u.bc_loss, u.policy_loss, u.episodes))
+                .collect::<Vec<_>>(),
+            w,
+        )
+    };
+    let (a, wa) = run();
+    let (b, wb) = run();
+    assert_eq!(a, b);
+    assert_eq!(wa, wb);
+}
