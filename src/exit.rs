@@ -16,6 +16,8 @@ pub enum ExitKind {
     /// 4: fault stop: model/policy error or deadline overrun under `overrun_policy = "stop"`.
     /// The base was stopped.
     FaultStop = 4,
+    /// 5: `--backend replay`: the replay diverged from the recording.
+    Diverged = 5,
     /// 130: interrupted by Ctrl-C (SIGINT) or SIGTERM. The base was stopped first.
     Interrupted = 130,
 }
@@ -77,4 +79,5 @@ Exit codes:
   2    bad command line or configuration (nothing moved)
   3    hardware error: camera, CAN interface or drive missing or failing (base stopped)
   4    fault stop: model/policy error or deadline overrun with overrun_policy = \"stop\" (base stopped)
+  5    replay diverged from the recording (--backend replay)
   130  interrupted by Ctrl-C / SIGTERM (base stopped first)";

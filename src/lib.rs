@@ -2,6 +2,8 @@
 //! in the config, and the run summary. Binaries stay thin; libraries stay free of CLI code.
 
 pub mod exit;
+pub mod record;
+pub mod replay;
 pub mod robot_io;
 pub mod summary;
 pub mod via_can;

@@ -47,6 +47,9 @@ pub struct RunSummary {
     pub jitter: Percentiles,
     #[serde(skip)]
     pub table: String,
+    /// `--record`: what was written and what was dropped.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recording: Option<crate::record::RecordingSummary>,
 }
 
 impl RunSummary {
@@ -84,6 +87,7 @@ impl RunSummary {
                 .collect(),
             jitter: stats.jitter(),
             table: stats.table(),
+            recording: None,
         }
     }
 
@@ -149,6 +153,9 @@ impl RunSummary {
             self.late_issues
         );
         s.push_str(&self.table);
+        if let Some(r) = &self.recording {
+            s.push_str(&r.line());
+        }
         s
     }
 }

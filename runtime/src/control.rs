@@ -17,7 +17,7 @@ use crate::features::{
     fusion_weight, match_features, DescriptorCode, Features, MatchSet, MAX_KEYPOINTS,
 };
 use crate::hal::{Camera, Clock, DriveBase, HalError};
-use crate::msg::{Action, Frame, Instant, MotionReport};
+use crate::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
 use crate::perception::{Extractor, PerceptionError};
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use crate::stats::{LoopStats, Stage};
@@ -97,6 +97,37 @@ pub struct StepRecord {
     pub w_global: f32,
     pub output: PolicyOutput,
     pub action: Option<Action>,
+    /// This step's stage durations in nanoseconds, indexed by [`Stage`] as `Stage::X as
+    /// usize` (command is 0 when no command was issued).
+    pub stage_ns: [u64; Stage::ALL.len()],
+    /// Command issue time minus the deadline `t0 + L`, nanoseconds (0 when not issued).
+    pub jitter_ns: i64,
+}
+
+/// What an observer sees after each step (borrowed from the loop's buffers).
+pub struct StepView<'a> {
+    pub record: &'a StepRecord,
+    pub outcome: StepOutcome,
+    pub motion: &'a MotionReport,
+    /// The base's status after the step.
+    pub status: BaseStatus,
+    pub frame: &'a Frame,
+    pub observation: &'a Features,
+    pub goal: &'a Features,
+    pub matches: &'a MatchSet,
+}
+
+/// Called after every completed step of [`ControlLoop::run_episode_observed`] (after the
+/// command and the motion, outside the timed t0..command span), e.g. by a recorder. It runs
+/// on the loop thread, so it must be quick and should not allocate.
+pub trait StepObserver {
+    fn after_step(&mut self, view: &StepView<'_>);
+}
+
+/// Observes nothing.
+pub struct NoObserver;
+impl StepObserver for NoObserver {
+    fn after_step(&mut self, _: &StepView<'_>) {}
 }
 
 /// Decides whether the agent has arrived: the simulator's oracle in evaluation, or a
@@ -234,6 +265,16 @@ where
         &self.matches
     }
 
+    /// The last observation's features.
+    pub fn observation(&self) -> &Features {
+        &self.obs
+    }
+
+    /// The goal image's features (set by [`Self::begin_episode`]).
+    pub fn goal_features(&self) -> &Features {
+        &self.goal
+    }
+
     /// Extracts the goal image's features (once per episode) and resets the policy state.
     pub fn begin_episode(&mut self, goal_image: &Frame) -> Result<(), LoopError> {
         self.extractor
@@ -249,7 +290,17 @@ where
         goal_image: &Frame,
         arrival: &mut dyn ArrivalCheck,
     ) -> Result<EpisodeReport, LoopError> {
-        let result = self.run_episode_inner(goal_image, arrival);
+        self.run_episode_observed(goal_image, arrival, &mut NoObserver)
+    }
+
+    /// [`Self::run_episode`], calling `observer` after every completed step.
+    pub fn run_episode_observed(
+        &mut self,
+        goal_image: &Frame,
+        arrival: &mut dyn ArrivalCheck,
+        observer: &mut dyn StepObserver,
+    ) -> Result<EpisodeReport, LoopError> {
+        let result = self.run_episode_inner(goal_image, arrival, observer);
         // Stop at the end of every episode, faulted or not: the wheels never keep a setpoint
         // past the loop's control. A stop error during fault handling must not hide the fault.
         let stopped = self.base.stop();
@@ -263,11 +314,22 @@ where
         &mut self,
         goal_image: &Frame,
         arrival: &mut dyn ArrivalCheck,
+        observer: &mut dyn StepObserver,
     ) -> Result<EpisodeReport, LoopError> {
         self.begin_episode(goal_image)?;
         let mut report = EpisodeReport::default();
         for step in 0..self.cfg.max_steps {
             let (outcome, motion) = self.step(step, arrival)?;
+            observer.after_step(&StepView {
+                record: &self.last,
+                outcome,
+                motion: &motion,
+                status: self.base.status(),
+                frame: &self.frame,
+                observation: &self.obs,
+                goal: &self.goal,
+                matches: &self.matches,
+            });
             report.steps = step + 1;
             match outcome {
                 StepOutcome::Arrived => {
@@ -340,6 +402,12 @@ where
         self.stats.record(Stage::Work, t4.0 - t0.0);
 
         let action = output.greedy_action();
+        let mut stage_ns = [0; Stage::ALL.len()];
+        stage_ns[Stage::Capture as usize] = t1.0 - t0.0;
+        stage_ns[Stage::Extract as usize] = t2.0 - t1.0;
+        stage_ns[Stage::Match as usize] = t3.0 - t2.0;
+        stage_ns[Stage::Policy as usize] = t4.0 - t3.0;
+        stage_ns[Stage::Work as usize] = t4.0 - t0.0;
         self.last = StepRecord {
             step,
             t0,
@@ -347,6 +415,8 @@ where
             w_global,
             output,
             action: None,
+            stage_ns,
+            jitter_ns: 0,
         };
         if arrival.arrived(&self.last) {
             return Ok((StepOutcome::Arrived, MotionReport::default()));
@@ -375,6 +445,8 @@ where
         self.stats.record(Stage::Command, t5.0 - t_issue.0);
         self.stats.commands += 1;
         self.last.action = Some(action);
+        self.last.stage_ns[Stage::Command as usize] = t5.0 - t_issue.0;
+        self.last.jitter_ns = t_issue.signed_nanos_since(deadline);
 
         let motion = self.wait_motion(t5)?;
         Ok((StepOutcome::Moved, motion))

@@ -12,6 +12,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+mod replay;
 mod robot;
 mod sim;
 
@@ -21,9 +22,20 @@ mod sim;
 #[command(name = "kprl-run", version, after_help = EXIT_CODES_HELP)]
 struct Args {
     /// `sim` for the built-in simulator, or a SocketCAN interface name (e.g. `can0`) to drive
-    /// a real robot (ODrive axes on that bus, V4L2 camera from the config).
-    #[arg(long, default_value = "sim", value_name = "sim|IFACE")]
+    /// a real robot (ODrive axes on that bus, V4L2 camera from the config), or `replay` to
+    /// re-run perception and policy on a recording (--input).
+    #[arg(long, default_value = "sim", value_name = "sim|IFACE|replay")]
     backend: String,
+
+    /// Record the run to this MCAP file (camera and goal images, keypoints, policy outputs,
+    /// latencies, base commands and feedback, sim ground truth, CAN frames with --via-can).
+    #[arg(long, value_name = "FILE")]
+    record: Option<PathBuf>,
+
+    /// `--backend replay`: the recording to replay. Uses the recorded configuration unless
+    /// --config is given.
+    #[arg(long, value_name = "FILE")]
+    input: Option<PathBuf>,
 
     /// Robot configuration (TOML). Without it, the built-in defaults are used
     /// (`--print-config` shows them).
@@ -137,7 +149,13 @@ fn try_main(args: Args) -> Result<(), Failure> {
     }
     let loop_cfg = LoopConfig::from_config(&cfg);
 
+    if args.backend != "replay" && args.input.is_some() {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--input is for --backend replay (to record a run use --record FILE)"
+        )));
+    }
     let (summary, fault) = match args.backend.as_str() {
+        "replay" => return replay::run(&args, &cfg, stop),
         "sim" => sim::run(&args, &cfg, loop_cfg, stop)?,
         iface => robot::run(iface, &args, &cfg, loop_cfg, stop)?,
     };

@@ -51,13 +51,59 @@ pub fn run(
     eprintln!("kprl-run: running on {iface}; Ctrl-C stops the base and exits");
     let mut lp = ControlLoop::new(camera, base, clock, extractor, policy, loop_cfg, stop)
         .map_err(Failure::config)?;
+    let mut rec = match &args.record {
+        Some(path) => {
+            let meta = kprl::record::run_metadata(&kprl::record::RunDescription {
+                backend: iface,
+                world: "robot",
+                seed: args.seed,
+                extractor: &ext_name,
+                policy: &pol_name,
+                cfg,
+            })
+            .map_err(Failure::config)?;
+            Some(
+                kprl::record::open_recorder(path, w, h, false, false, meta, lp.clock.now().0)
+                    .map_err(Failure::config)?,
+            )
+        }
+        None => None,
+    };
     let mut results = Vec::new();
     let mut fault = None;
     for index in 0..args.episodes {
         let mut arrival = MatchCountArrival {
             min_matches: cfg.control.arrival_min_matches as usize,
         };
-        match lp.run_episode(&goal, &mut arrival) {
+        let result = match rec.as_mut() {
+            Some(r) => {
+                r.begin_episode(recorder::EpisodeStart {
+                    index: index as u32,
+                    t_ns: lp.clock.now().0,
+                    goal: goal.clone(),
+                    info: serde_json::json!({ "goal_image": goal_path.display().to_string() }),
+                });
+                let res =
+                    lp.run_episode_observed(&goal, &mut arrival, &mut kprl::record::RecordSteps(r));
+                let (steps, arrived, fault) = match &res {
+                    Ok(rep) => (rep.steps, rep.arrived, None),
+                    Err(e) => (0, false, Some(e.to_string())),
+                };
+                r.end_episode(
+                    lp.clock.now().0,
+                    recorder::schema::EpisodeEndMsg {
+                        index: index as u32,
+                        steps,
+                        arrived,
+                        fault,
+                        ..Default::default()
+                    },
+                );
+                res
+            }
+            None => lp.run_episode(&goal, &mut arrival),
+        };
+        match result {
             Ok(r) => results.push(EpisodeResult {
                 index,
                 steps: r.steps,
@@ -77,9 +123,15 @@ pub fn run(
     if let Err(e) = lp.base.shutdown() {
         eprintln!("kprl-run: warning: {iface}: shutting the drives down to IDLE failed: {e}");
     }
-    let summary = summary_for(
+    let mut summary = summary_for(
         iface, "robot", &ext_name, &pol_name, cfg, results, &lp.stats,
     );
+    if let (Some(r), Some(path)) = (rec, &args.record) {
+        summary.recording = Some(kprl::record::RecordingSummary::from_result(
+            path,
+            r.finish(),
+        ));
+    }
     Ok((summary, fault))
 }
 

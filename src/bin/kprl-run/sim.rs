@@ -2,14 +2,19 @@
 
 use crate::{faulted, summary_for, Args};
 use anyhow::Context as _;
+use drivers::inproc::InProcBus;
 use kprl::exit::Failure;
+use kprl::record::{RecordingSummary, RunDescription};
 use kprl::robot_io::odrive_config;
 use kprl::summary::{EpisodeResult, RunSummary};
 use kprl::via_can::ViaCanBase;
 use kprl::wiring;
+use recorder::{CanRecord, EpisodeStart, Pose2, Recorder};
 use runtime::clock::{FastForwardClock, MonotonicClock};
 use runtime::config::Config;
-use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, MatchCountArrival, StepRecord};
+use runtime::control::{
+    ArrivalCheck, ControlLoop, LoopConfig, MatchCountArrival, StepObserver, StepRecord, StepView,
+};
 use runtime::hal::{Clock, DriveBase};
 use runtime::msg::Frame;
 use sim_backend::episode::sample_episodes_in_scene;
@@ -76,19 +81,63 @@ pub fn run(
     }
 }
 
-/// The drive base for one simulator: direct, or through the CAN stack.
+/// The drive base for one simulator: direct, or through the CAN stack (then with its bus,
+/// so `--record` can log the raw frames).
 fn make_base<K: Clock>(
     args: &Args,
     cfg: &Config,
     sim: &SimBackend,
     clock: &K,
-) -> Result<Box<dyn DriveBase>, Failure> {
+) -> Result<(Box<dyn DriveBase>, Option<InProcBus>), Failure> {
     if args.via_can {
         let base = ViaCanBase::start(sim.clone(), odrive_config(cfg), clock.now())
             .map_err(Failure::hardware)?;
-        Ok(Box::new(base))
+        let bus = base.drive.bus().clone();
+        Ok((Box::new(base), Some(bus)))
     } else {
-        Ok(Box::new(sim.base()))
+        Ok((Box::new(sim.base()), None))
+    }
+}
+
+/// `--record`: copies each step (and the simulator's ground truth) into the recorder.
+struct SimRecording<'a> {
+    rec: &'a mut Recorder,
+    sim: &'a SimBackend,
+    /// Pose when the current step's frame was captured (= after the previous motion).
+    pose: Pose2,
+    bus: Option<&'a InProcBus>,
+}
+
+fn pose2(p: sim_backend::Pose) -> Pose2 {
+    Pose2 {
+        x: p.x,
+        y: p.y,
+        yaw: p.yaw,
+    }
+}
+
+impl StepObserver for SimRecording<'_> {
+    fn after_step(&mut self, view: &StepView<'_>) {
+        let bus = self.bus;
+        self.rec.record_step(view, Some(self.pose), |slot| {
+            // The in-process bus hands its log over as a Vec (one allocation per step, only
+            // in --via-can recordings).
+            if let Some(bus) = bus {
+                slot.push_can(bus.take_log().into_iter().map(|(port, f)| {
+                    let mut data = [0; 8];
+                    data[..f.data().len()].copy_from_slice(f.data());
+                    CanRecord {
+                        t_ns: f.timestamp().as_nanos(),
+                        id: f.id(),
+                        rtr: f.is_remote(),
+                        len: f.data().len() as u8,
+                        data,
+                        sender: bus.port_name(port),
+                    }
+                }));
+            }
+        });
+        self.pose = pose2(self.sim.pose());
     }
 }
 
@@ -123,7 +172,7 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         sim_cfg.clone(),
         Arc::new(clock.clone()),
     );
-    let base = make_base(args, cfg, &sim, &clock)?;
+    let (base, mut bus) = make_base(args, cfg, &sim, &clock)?;
     let mut lp = ControlLoop::new(
         sim.camera(),
         base,
@@ -139,6 +188,34 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         "kprl-run: running {} episode(s) on the simulator ({world}); Ctrl-C stops the base and exits",
         eps.len()
     );
+    let mut rec = match &args.record {
+        Some(path) => {
+            let meta = kprl::record::run_metadata(&RunDescription {
+                backend: if args.via_can { "sim --via-can" } else { "sim" },
+                world: &world,
+                seed: args.seed,
+                extractor: &ext_name,
+                policy: &pol_name,
+                cfg,
+            })
+            .map_err(Failure::config)?;
+            let r = kprl::record::open_recorder(
+                path,
+                width,
+                height,
+                true,
+                args.via_can,
+                meta,
+                lp.clock.now().as_nanos(),
+            )
+            .map_err(Failure::config)?;
+            if let Some(b) = &bus {
+                b.record();
+            }
+            Some(r)
+        }
+        None => None,
+    };
     let mut goal = Frame::new(width, height);
     let mut results = Vec::new();
     let mut fault = None;
@@ -150,18 +227,62 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                 Arc::new(clock.clone()),
             );
             lp.camera = sim.camera();
-            lp.base = make_base(args, cfg, &sim, &lp.clock)?;
+            let (base, new_bus) = make_base(args, cfg, &sim, &lp.clock)?;
+            lp.base = base;
+            bus = new_bus;
+            if let (Some(b), Some(_)) = (&bus, &rec) {
+                b.record();
+            }
         }
         sim.set_episode(ep).map_err(Failure::config)?;
         sim.render_goal(&mut goal).map_err(Failure::config)?;
-        let result = if args.self_stop {
-            let mut arrival = MatchCountArrival {
-                min_matches: cfg.control.arrival_min_matches as usize,
-            };
-            lp.run_episode(&goal, &mut arrival)
-        } else {
-            lp.run_episode(&goal, &mut SimOracle(&sim))
+        if let Some(r) = rec.as_mut() {
+            r.begin_episode(EpisodeStart {
+                index: index as u32,
+                t_ns: lp.clock.now().as_nanos(),
+                goal: goal.clone(),
+                info: serde_json::json!({ "sim_episode": ep }),
+            });
+        }
+        let mut arrival_match = MatchCountArrival {
+            min_matches: cfg.control.arrival_min_matches as usize,
         };
+        let mut oracle = SimOracle(&sim);
+        let arrival: &mut dyn ArrivalCheck = if args.self_stop {
+            &mut arrival_match
+        } else {
+            &mut oracle
+        };
+        let result = match rec.as_mut() {
+            Some(r) => {
+                let mut obs = SimRecording {
+                    rec: r,
+                    sim: &sim,
+                    pose: pose2(sim.pose()),
+                    bus: bus.as_ref(),
+                };
+                lp.run_episode_observed(&goal, arrival, &mut obs)
+            }
+            None => lp.run_episode(&goal, arrival),
+        };
+        if let Some(r) = rec.as_mut() {
+            let (steps, arrived, fault) = match &result {
+                Ok(rep) => (rep.steps, rep.arrived, None),
+                Err(e) => (0, false, Some(e.to_string())),
+            };
+            let outcome = sim.outcome().ok();
+            r.end_episode(
+                lp.clock.now().as_nanos(),
+                recorder::schema::EpisodeEndMsg {
+                    index: index as u32,
+                    steps,
+                    arrived,
+                    success: outcome.as_ref().map(|o| o.success),
+                    spl: outcome.as_ref().map(|o| o.spl()),
+                    fault,
+                },
+            );
+        }
         match result {
             Ok(report) => {
                 let outcome = sim.outcome().map_err(Failure::config)?;
@@ -188,8 +309,11 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
     } else {
         "sim"
     };
-    let summary = summary_for(
+    let mut summary = summary_for(
         backend, &world, &ext_name, &pol_name, cfg, results, &lp.stats,
     );
+    if let (Some(r), Some(path)) = (rec, &args.record) {
+        summary.recording = Some(RecordingSummary::from_result(path, r.finish()));
+    }
     Ok((summary, fault))
 }

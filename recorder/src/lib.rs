@@ -1,0 +1,59 @@
+//! kprl recording and replay.
+//!
+//! [`Recorder`] writes a run to an MCAP file that Foxglove opens: camera frames and the goal
+//! image (`foxglove.RawImage`, rgb8, lossless so a replay sees the very same pixels),
+//! keypoints and matches (`foxglove.ImageAnnotations`), the policy's action, logits, fusion
+//! weight and n_match, per-stage latencies, base commands and feedback, raw CAN frames
+//! (`--via-can`), the simulator's ground-truth pose, and a `kprl.run` metadata record (model
+//! hashes, config, version, seed). Channel list: [`schema::ALL_CHANNELS`].
+//!
+//! [`Recording`] reads it back; `kprl-run --backend replay` re-runs perception and policy on
+//! the recorded frames and compares.
+//!
+//! # What a SIGKILL leaves
+//!
+//! The file is written in zstd chunks. The writer thread closes a chunk and flushes the file
+//! at least every [`RecorderConfig::flush_every`] (500 ms) and at every episode end, so a
+//! killed run keeps every step handed to the writer more than ~`flush_every` before the
+//! kill, in complete chunks; only the summary/footer and the chunk being built are lost.
+//! [`Recording::open`] (and any linear MCAP reader, or `mcap recover`) reads such a file up
+//! to its torn tail.
+
+pub mod base64;
+pub mod read;
+pub mod schema;
+pub mod writer;
+
+pub use read::{RecordedEpisode, RecordedStep, Recording};
+pub use writer::{
+    unix_offset_ns, CanRecord, EpisodeStart, Pose2, RecordReport, Recorder, RecorderConfig,
+    StepSlot,
+};
+
+use std::path::PathBuf;
+
+/// Recording errors (writer side).
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("{}: cannot create the recording: {source}; check that the directory exists and is writable", path.display())]
+    Create {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: writing the recording failed: {detail}", path.display())]
+    Write { path: PathBuf, detail: String },
+}
+
+/// Errors reading a recording back.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    #[error("{}: cannot read the recording: {source}; record one with `kprl-run --record FILE`", path.display())]
+    Open {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: not an MCAP file (bad magic); give a file written by `kprl-run --record`", path.display())]
+    NotMcap { path: PathBuf },
+    #[error("{}: corrupt recording: {detail}", path.display())]
+    Corrupt { path: PathBuf, detail: String },
+}

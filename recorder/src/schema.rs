@@ -1,0 +1,234 @@
+//! Channels, schemas and message bodies of a kprl recording.
+//!
+//! Every channel is `json` with a `jsonschema` schema (Foxglove accepts JSON messages with
+//! JSON Schema; bytes are base64 strings, as its schemas declare). Image, annotation and pose
+//! channels use Foxglove's own schema names (`foxglove.RawImage`, `foxglove.ImageAnnotations`,
+//! `foxglove.PoseInFrame`) so its image and 3-D panels show them; the rest are `kprl.*`.
+//!
+//! Every per-step message has the MCAP `sequence` of its step (a counter over the whole run,
+//! from 0) and `log_time` = the step's capture time `t0` on the UNIX clock, so all channels of
+//! one step line up in time and can be joined on `sequence`.
+
+use serde::{Deserialize, Serialize};
+
+/// One channel: topic, schema name and JSON Schema text.
+#[derive(Clone, Copy, Debug)]
+pub struct ChannelDef {
+    pub topic: &'static str,
+    pub schema: &'static str,
+    pub schema_text: &'static str,
+}
+
+pub const TIME: &str = r#"{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}}"#;
+
+const RAW_IMAGE: &str = r#"{"title":"foxglove.RawImage","description":"A raw image","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"width":{"type":"integer","minimum":0},"height":{"type":"integer","minimum":0},"encoding":{"type":"string"},"step":{"type":"integer","minimum":0},"data":{"type":"string","contentEncoding":"base64"}}}"#;
+
+const IMAGE_ANNOTATIONS: &str = r##"{"title":"foxglove.ImageAnnotations","description":"Array of annotations for a 2D image","type":"object","$defs":{"time":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"color":{"type":"object","properties":{"r":{"type":"number"},"g":{"type":"number"},"b":{"type":"number"},"a":{"type":"number"}}},"point2":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"}}}},"properties":{"circles":{"type":"array","items":{"type":"object","properties":{"timestamp":{"$ref":"#/$defs/time"},"position":{"$ref":"#/$defs/point2"},"diameter":{"type":"number"},"thickness":{"type":"number"},"fill_color":{"$ref":"#/$defs/color"},"outline_color":{"$ref":"#/$defs/color"}}}},"points":{"type":"array","items":{"type":"object","properties":{"timestamp":{"$ref":"#/$defs/time"},"type":{"type":"integer","description":"0 UNKNOWN, 1 POINTS, 2 LINE_LOOP, 3 LINE_STRIP, 4 LINE_LIST"},"points":{"type":"array","items":{"$ref":"#/$defs/point2"}},"outline_color":{"$ref":"#/$defs/color"},"outline_colors":{"type":"array","items":{"$ref":"#/$defs/color"}},"fill_color":{"$ref":"#/$defs/color"},"thickness":{"type":"number"}}}},"texts":{"type":"array","items":{"type":"object","properties":{"timestamp":{"$ref":"#/$defs/time"},"position":{"$ref":"#/$defs/point2"},"text":{"type":"string"},"font_size":{"type":"number"},"text_color":{"$ref":"#/$defs/color"},"background_color":{"$ref":"#/$defs/color"}}}}}}"##;
+
+const POSE_IN_FRAME: &str = r#"{"title":"foxglove.PoseInFrame","description":"A timestamped pose for an object or reference frame in 3D space","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"pose":{"type":"object","properties":{"position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}"#;
+
+const POLICY_STEP: &str = r#"{"title":"kprl.PolicyStep","type":"object","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"t0_ns":{"type":"integer","description":"capture time on the loop clock"},"action":{"type":"string","enum":["forward","left","right"],"description":"greedy action the policy chose (issued or not: see /base/command)"},"logits":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"value":{"type":"number"},"n_match":{"type":"integer"},"w_global":{"type":["number","null"],"description":"fusion weight of the global branch"},"outcome":{"type":"string","enum":["moved","skipped","arrived"]}}}"#;
+
+const STAGE_LATENCY: &str = r#"{"title":"kprl.StageLatency","type":"object","description":"stage durations of one step, nanoseconds","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"capture_ns":{"type":"integer"},"extract_ns":{"type":"integer"},"match_ns":{"type":"integer"},"policy_ns":{"type":"integer"},"command_ns":{"type":"integer"},"work_ns":{"type":"integer","description":"t0..end of policy"},"jitter_ns":{"type":"integer","description":"command issue minus t0 + L"}}}"#;
+
+const BASE_COMMAND: &str = r#"{"title":"kprl.BaseCommand","type":"object","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"action":{"type":["string","null"],"enum":["forward","left","right",null],"description":"command sent to the base; null when none was issued (skipped or arrived)"}}}"#;
+
+const BASE_FEEDBACK: &str = r#"{"title":"kprl.BaseFeedback","type":"object","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"distance_m":{"type":"number"},"yaw_rad":{"type":"number"},"collided":{"type":"boolean"},"healthy":{"type":"boolean"},"moving":{"type":"boolean"},"error_bits":{"type":"integer"}}}"#;
+
+const CAN_FRAMES: &str = r#"{"title":"kprl.CanFrames","type":"object","description":"raw CAN frames that completed on the wire during one step","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"overflow":{"type":"integer","description":"frames not recorded (slot full)"},"frames":{"type":"array","items":{"type":"object","properties":{"t_ns":{"type":"integer"},"id":{"type":"integer"},"rtr":{"type":"boolean"},"data":{"type":"string","description":"hex"},"sender":{"type":"string"}}}}}}"#;
+
+const EPISODE: &str = r#"{"title":"kprl.Episode","type":"object","properties":{"index":{"type":"integer"},"sequence_start":{"type":"integer"},"info":{"type":"object","description":"backend-specific episode description (simulator: start and goal pose)"}}}"#;
+
+const EPISODE_END: &str = r#"{"title":"kprl.EpisodeEnd","type":"object","properties":{"index":{"type":"integer"},"steps":{"type":"integer"},"arrived":{"type":"boolean"},"success":{"type":["boolean","null"]},"spl":{"type":["number","null"]},"fault":{"type":["string","null"]}}}"#;
+
+pub const CAMERA_IMAGE: ChannelDef = ChannelDef {
+    topic: "/camera/image",
+    schema: "foxglove.RawImage",
+    schema_text: RAW_IMAGE,
+};
+pub const CAMERA_ANNOTATIONS: ChannelDef = ChannelDef {
+    topic: "/camera/annotations",
+    schema: "foxglove.ImageAnnotations",
+    schema_text: IMAGE_ANNOTATIONS,
+};
+pub const GOAL_IMAGE: ChannelDef = ChannelDef {
+    topic: "/goal/image",
+    schema: "foxglove.RawImage",
+    schema_text: RAW_IMAGE,
+};
+pub const GOAL_ANNOTATIONS: ChannelDef = ChannelDef {
+    topic: "/goal/annotations",
+    schema: "foxglove.ImageAnnotations",
+    schema_text: IMAGE_ANNOTATIONS,
+};
+pub const POLICY: ChannelDef = ChannelDef {
+    topic: "/policy",
+    schema: "kprl.PolicyStep",
+    schema_text: POLICY_STEP,
+};
+pub const LATENCY: ChannelDef = ChannelDef {
+    topic: "/latency",
+    schema: "kprl.StageLatency",
+    schema_text: STAGE_LATENCY,
+};
+pub const COMMAND: ChannelDef = ChannelDef {
+    topic: "/base/command",
+    schema: "kprl.BaseCommand",
+    schema_text: BASE_COMMAND,
+};
+pub const FEEDBACK: ChannelDef = ChannelDef {
+    topic: "/base/feedback",
+    schema: "kprl.BaseFeedback",
+    schema_text: BASE_FEEDBACK,
+};
+pub const SIM_POSE: ChannelDef = ChannelDef {
+    topic: "/sim/pose",
+    schema: "foxglove.PoseInFrame",
+    schema_text: POSE_IN_FRAME,
+};
+pub const CAN: ChannelDef = ChannelDef {
+    topic: "/can/frames",
+    schema: "kprl.CanFrames",
+    schema_text: CAN_FRAMES,
+};
+pub const EPISODE_START: ChannelDef = ChannelDef {
+    topic: "/episode",
+    schema: "kprl.Episode",
+    schema_text: EPISODE,
+};
+pub const EPISODE_RESULT: ChannelDef = ChannelDef {
+    topic: "/episode/end",
+    schema: "kprl.EpisodeEnd",
+    schema_text: EPISODE_END,
+};
+
+/// Every channel, in registration order.
+pub const ALL_CHANNELS: [ChannelDef; 12] = [
+    EPISODE_START,
+    GOAL_IMAGE,
+    GOAL_ANNOTATIONS,
+    CAMERA_IMAGE,
+    CAMERA_ANNOTATIONS,
+    POLICY,
+    LATENCY,
+    COMMAND,
+    FEEDBACK,
+    SIM_POSE,
+    CAN,
+    EPISODE_RESULT,
+];
+
+/// Name of the metadata record written at the start (run description).
+pub const METADATA_RUN: &str = "kprl.run";
+/// Name of the metadata record written by a clean finish (counts and drops).
+pub const METADATA_RESULT: &str = "kprl.recording";
+
+/// Foxglove `time`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Time {
+    pub sec: u64,
+    pub nsec: u32,
+}
+
+impl Time {
+    pub fn from_nanos(ns: u64) -> Self {
+        Time {
+            sec: ns / 1_000_000_000,
+            nsec: (ns % 1_000_000_000) as u32,
+        }
+    }
+    pub fn as_nanos(self) -> u64 {
+        self.sec * 1_000_000_000 + self.nsec as u64
+    }
+}
+
+/// `foxglove.RawImage` as read back (written from borrowed buffers in `writer`).
+#[derive(Clone, Debug, Deserialize)]
+pub struct RawImageMsg {
+    pub timestamp: Time,
+    pub frame_id: String,
+    pub width: u32,
+    pub height: u32,
+    pub encoding: String,
+    pub step: u32,
+    pub data: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PolicyMsg {
+    pub episode: u32,
+    pub step: u32,
+    pub t0_ns: u64,
+    pub action: String,
+    pub logits: [f32; 3],
+    pub value: f32,
+    pub n_match: usize,
+    pub w_global: Option<f32>,
+    pub outcome: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LatencyMsg {
+    pub episode: u32,
+    pub step: u32,
+    pub capture_ns: u64,
+    pub extract_ns: u64,
+    pub match_ns: u64,
+    pub policy_ns: u64,
+    pub command_ns: u64,
+    pub work_ns: u64,
+    pub jitter_ns: i64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CommandMsg {
+    pub episode: u32,
+    pub step: u32,
+    pub action: Option<String>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FeedbackMsg {
+    pub episode: u32,
+    pub step: u32,
+    pub distance_m: f64,
+    pub yaw_rad: f64,
+    pub collided: bool,
+    pub healthy: bool,
+    pub moving: bool,
+    pub error_bits: u32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EpisodeMsg {
+    pub index: u32,
+    pub sequence_start: u32,
+    pub info: serde_json::Value,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct EpisodeEndMsg {
+    pub index: u32,
+    pub steps: u32,
+    pub arrived: bool,
+    pub success: Option<bool>,
+    pub spl: Option<f64>,
+    pub fault: Option<String>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schemas_are_json_and_topics_unique() {
+        let mut topics = std::collections::BTreeSet::new();
+        for c in ALL_CHANNELS {
+            let v: serde_json::Value =
+                serde_json::from_str(c.schema_text).unwrap_or_else(|e| panic!("{}: {e}", c.schema));
+            assert_eq!(v["title"], c.schema, "{}", c.topic);
+            assert!(topics.insert(c.topic));
+        }
+        let _: serde_json::Value = serde_json::from_str(TIME).unwrap();
+    }
+}

@@ -1,0 +1,845 @@
+//! The recorder: a pool of preallocated step slots, a bounded queue and a writer thread.
+//!
+//! Invariants:
+//! - The loop thread never waits for the disk. [`Recorder::record_step`] takes a free slot
+//!   from the pool, copies the step into it (memcpy of the frame, fixed-size arrays for the
+//!   rest) and `try_send`s it; with no free slot or a full queue the step is **dropped and
+//!   counted** ([`Recorder::dropped`]). Slots come back from the writer thread, so recording
+//!   a step allocates nothing (tested in `tests/record_replay.rs` with a counting allocator).
+//! - Episode start/end messages are rare and needed for replay, so they are never dropped:
+//!   they are sent with a blocking `send` between episodes, when the base is stopped.
+//! - The writer thread finishes the current MCAP chunk (zstd-compressed) at least every
+//!   `flush_every` and flushes the file, so a process killed with SIGKILL leaves a file whose
+//!   completed chunks are readable (see the crate docs for the exact guarantee).
+//! - A write error stops writing (the run goes on); it is reported by [`Recorder::finish`].
+
+use crate::base64;
+use crate::schema::{self, ChannelDef, Time};
+use crate::RecordError;
+use heapless::Vec as HVec;
+use runtime::control::{StepOutcome, StepView};
+use runtime::features::MAX_KEYPOINTS;
+use runtime::msg::{Action, BaseStatus, Frame, MotionReport};
+use runtime::stats::Stage;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+/// Recorder settings.
+#[derive(Clone, Debug)]
+pub struct RecorderConfig {
+    /// Camera frame size (every slot holds one frame of this size).
+    pub width: u32,
+    pub height: u32,
+    /// Steps the queue holds before steps are dropped.
+    pub queue_len: usize,
+    /// Longest time between chunk flushes (bounds what a SIGKILL loses).
+    pub flush_every: Duration,
+    /// Target uncompressed chunk size in bytes.
+    pub chunk_size: u64,
+    /// Raw CAN frames recorded per step at most (0: no CAN channel).
+    pub can_frames_per_step: usize,
+    /// Record ground-truth pose (simulator).
+    pub sim_pose: bool,
+}
+
+impl RecorderConfig {
+    pub fn new(width: u32, height: u32) -> Self {
+        RecorderConfig {
+            width,
+            height,
+            queue_len: 64,
+            flush_every: Duration::from_millis(500),
+            chunk_size: 1 << 20,
+            can_frames_per_step: 0,
+            sim_pose: false,
+        }
+    }
+}
+
+/// A planar ground-truth pose (simulator): metres and radians, counter-clockwise yaw.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Pose2 {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+}
+
+/// One raw CAN frame (recorded in `--via-can` runs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CanRecord {
+    pub t_ns: u64,
+    pub id: u16,
+    pub rtr: bool,
+    pub len: u8,
+    pub data: [u8; 8],
+    pub sender: &'static str,
+}
+
+/// Everything recorded for one step, in buffers allocated once.
+pub struct StepSlot {
+    pub sequence: u32,
+    pub episode: u32,
+    pub record: runtime::control::StepRecord,
+    pub outcome: StepOutcome,
+    pub motion: MotionReport,
+    pub status: BaseStatus,
+    pub frame: Frame,
+    /// Observation keypoints (x, y) in pixels.
+    pub keypoints: HVec<[f32; 2], MAX_KEYPOINTS>,
+    /// Goal keypoints (x, y), pixels: filled at step 0 of an episode only.
+    pub goal_keypoints: HVec<[f32; 2], MAX_KEYPOINTS>,
+    /// Matches: observation (x, y) and goal (x, y), pixels.
+    pub matches: HVec<[f32; 4], MAX_KEYPOINTS>,
+    /// Ground-truth pose when the frame was captured (simulator).
+    pub pose: Option<Pose2>,
+    /// Raw CAN frames during this step; capacity fixed at construction.
+    pub can: Vec<CanRecord>,
+    pub can_overflow: u32,
+}
+
+impl StepSlot {
+    fn new(cfg: &RecorderConfig) -> Box<Self> {
+        Box::new(StepSlot {
+            sequence: 0,
+            episode: 0,
+            record: Default::default(),
+            outcome: StepOutcome::Moved,
+            motion: MotionReport::default(),
+            status: BaseStatus::default(),
+            frame: Frame::new(cfg.width, cfg.height),
+            keypoints: HVec::new(),
+            goal_keypoints: HVec::new(),
+            matches: HVec::new(),
+            pose: None,
+            can: Vec::with_capacity(cfg.can_frames_per_step),
+            can_overflow: 0,
+        })
+    }
+
+    /// Appends CAN frames up to the slot's capacity (the rest are counted, not stored).
+    pub fn push_can(&mut self, frames: impl IntoIterator<Item = CanRecord>) {
+        for f in frames {
+            if self.can.len() < self.can.capacity() {
+                self.can.push(f);
+            } else {
+                self.can_overflow += 1;
+            }
+        }
+    }
+}
+
+/// What a backend says about an episode when it starts.
+pub struct EpisodeStart {
+    pub index: u32,
+    /// Wall-clock-free loop time of the start, nanoseconds on the loop clock.
+    pub t_ns: u64,
+    pub goal: Frame,
+    /// Backend-specific description (simulator: scene, start and goal pose).
+    pub info: serde_json::Value,
+}
+
+enum Msg {
+    Step(Box<StepSlot>),
+    Episode(Box<EpisodeStart>),
+    EpisodeEnd(u64, schema::EpisodeEndMsg),
+}
+
+/// Messages written per channel, drops and the file, after [`Recorder::finish`].
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct RecordReport {
+    pub path: PathBuf,
+    pub steps_recorded: u64,
+    pub steps_dropped: u64,
+    pub messages: BTreeMap<String, u64>,
+    pub bytes: u64,
+}
+
+struct Shared {
+    pool: Mutex<Vec<Box<StepSlot>>>,
+    /// Steps dropped by the loop side (read by the writer for the final metadata).
+    dropped: AtomicU64,
+}
+
+/// The loop-side handle. See the module docs.
+pub struct Recorder {
+    shared: Arc<Shared>,
+    tx: Option<SyncSender<Msg>>,
+    thread: Option<JoinHandle<Result<RecordReport, RecordError>>>,
+    path: PathBuf,
+    /// Added to loop-clock nanoseconds to get UNIX nanoseconds (log_time).
+    pub unix_offset_ns: u64,
+    sequence: u32,
+    episode: u32,
+    sent: u64,
+    sim_pose: bool,
+}
+
+/// UNIX-time offset of a loop clock that reads `now_ns` at this moment.
+pub fn unix_offset_ns(now_ns: u64) -> u64 {
+    let unix = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    unix.saturating_sub(now_ns)
+}
+
+impl Recorder {
+    /// Creates `path`, writes the header and the `kprl.run` metadata, registers the channels
+    /// and starts the writer thread. `unix_offset_ns` maps loop-clock time to UNIX time.
+    pub fn create(
+        path: &Path,
+        cfg: RecorderConfig,
+        metadata: BTreeMap<String, String>,
+        unix_offset_ns: u64,
+    ) -> Result<Recorder, RecordError> {
+        let file = File::create(path).map_err(|e| RecordError::Create {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        let mcap_err = |e: mcap::McapError| RecordError::Write {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        };
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(cfg.chunk_size))
+            .profile("")
+            .library(format!("kprl-recorder {}", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::with_capacity(1 << 16, file))
+            .map_err(mcap_err)?;
+        w.write_metadata(&mcap::records::Metadata {
+            name: schema::METADATA_RUN.into(),
+            metadata,
+        })
+        .map_err(mcap_err)?;
+        let mut ids = BTreeMap::new();
+        for c in schema::ALL_CHANNELS {
+            if (c.topic == schema::SIM_POSE.topic && !cfg.sim_pose)
+                || (c.topic == schema::CAN.topic && cfg.can_frames_per_step == 0)
+            {
+                continue;
+            }
+            let sid = w
+                .add_schema(c.schema, "jsonschema", c.schema_text.as_bytes())
+                .map_err(mcap_err)?;
+            let cid = w
+                .add_channel(sid, c.topic, "json", &BTreeMap::new())
+                .map_err(mcap_err)?;
+            ids.insert(c.topic, cid);
+        }
+        // The schema and channel records go into the first chunk: flush it now so even a
+        // run killed in its first steps leaves a file that names its channels.
+        w.flush().map_err(mcap_err)?;
+
+        let n_slots = cfg.queue_len + 2;
+        let shared = Arc::new(Shared {
+            pool: Mutex::new((0..n_slots).map(|_| StepSlot::new(&cfg)).collect()),
+            dropped: AtomicU64::new(0),
+        });
+        let (tx, rx) = mpsc::sync_channel(cfg.queue_len);
+        let thread = {
+            let shared = shared.clone();
+            let thread_path = path.to_path_buf();
+            let flush_every = cfg.flush_every;
+            std::thread::Builder::new()
+                .name("kprl-recorder".into())
+                .spawn(move || {
+                    writer_thread(
+                        WriterState::new(w, ids, thread_path, unix_offset_ns),
+                        rx,
+                        shared,
+                        flush_every,
+                    )
+                })
+                .map_err(|e| RecordError::Create {
+                    path: path.to_path_buf(),
+                    source: e,
+                })?
+        };
+        Ok(Recorder {
+            shared,
+            tx: Some(tx),
+            thread: Some(thread),
+            path: path.to_path_buf(),
+            unix_offset_ns,
+            sequence: 0,
+            episode: 0,
+            sent: 0,
+            sim_pose: cfg.sim_pose,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Steps dropped so far (no free slot, or the queue was full).
+    pub fn dropped(&self) -> u64 {
+        self.shared.dropped.load(Ordering::Relaxed)
+    }
+
+    fn count_drop(&self) {
+        self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Steps handed to the writer so far.
+    pub fn sent(&self) -> u64 {
+        self.sent
+    }
+
+    /// Starts an episode: writes its goal image, goal keypoints and description. Blocks until
+    /// the queue has room (between episodes only; never dropped).
+    pub fn begin_episode(&mut self, mut ep: EpisodeStart) {
+        self.episode = ep.index;
+        ep.info = match ep.info {
+            serde_json::Value::Object(mut m) => {
+                m.insert("sequence_start".into(), self.sequence.into());
+                serde_json::Value::Object(m)
+            }
+            other => other,
+        };
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(Msg::Episode(Box::new(ep)));
+        }
+    }
+
+    /// Ends the current episode with its result (never dropped).
+    pub fn end_episode(&mut self, t_ns: u64, result: schema::EpisodeEndMsg) {
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(Msg::EpisodeEnd(t_ns, result));
+        }
+    }
+
+    /// Records one step: copies `view` (and what `extra` adds, e.g. CAN frames) into a free
+    /// slot and queues it. Never blocks; never allocates. Returns false when it was dropped.
+    pub fn record_step(
+        &mut self,
+        view: &StepView<'_>,
+        pose: Option<Pose2>,
+        extra: impl FnOnce(&mut StepSlot),
+    ) -> bool {
+        let sequence = self.sequence;
+        self.sequence += 1;
+        let slot = self
+            .shared
+            .pool
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop();
+        let Some(mut slot) = slot else {
+            self.count_drop();
+            return false;
+        };
+        slot.sequence = sequence;
+        slot.episode = self.episode;
+        slot.record = *view.record;
+        slot.outcome = view.outcome;
+        slot.motion = *view.motion;
+        slot.status = view.status;
+        slot.goal_keypoints.clear();
+        if view.record.step == 0 {
+            for k in &view.goal.keypoints {
+                let _ = slot.goal_keypoints.push([k.x, k.y]);
+            }
+        }
+        slot.frame.copy_from(view.frame);
+        slot.keypoints.clear();
+        for k in &view.observation.keypoints {
+            let _ = slot.keypoints.push([k.x, k.y]);
+        }
+        slot.matches.clear();
+        for p in &view.matches.pairs {
+            let (o, g) = (
+                view.observation.keypoints.get(p.obs as usize),
+                view.goal.keypoints.get(p.goal as usize),
+            );
+            if let (Some(o), Some(g)) = (o, g) {
+                let _ = slot.matches.push([o.x, o.y, g.x, g.y]);
+            }
+        }
+        slot.pose = if self.sim_pose { pose } else { None };
+        slot.can.clear();
+        slot.can_overflow = 0;
+        extra(&mut slot);
+        let Some(tx) = &self.tx else {
+            self.give_back(slot);
+            self.count_drop();
+            return false;
+        };
+        match tx.try_send(Msg::Step(slot)) {
+            Ok(()) => {
+                self.sent += 1;
+                true
+            }
+            Err(TrySendError::Full(Msg::Step(s)) | TrySendError::Disconnected(Msg::Step(s))) => {
+                self.give_back(s);
+                self.count_drop();
+                false
+            }
+            Err(_) => {
+                self.count_drop();
+                false
+            }
+        }
+    }
+
+    fn give_back(&self, slot: Box<StepSlot>) {
+        self.shared
+            .pool
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(slot);
+    }
+
+    /// Drains the queue, writes the `kprl.recording` metadata and the MCAP summary and footer,
+    /// and closes the file.
+    pub fn finish(mut self) -> Result<RecordReport, RecordError> {
+        self.tx = None; // closes the channel: the writer drains and finishes
+        let thread = self.thread.take().expect("finish consumes the recorder");
+        let mut report = thread.join().map_err(|_| RecordError::Write {
+            path: self.path.clone(),
+            detail: "the writer thread panicked".into(),
+        })??;
+        report.steps_dropped = self.dropped();
+        Ok(report)
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        // Dropped without finish (an error path): still close the file properly.
+        self.tx = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+struct WriterState {
+    w: Option<mcap::Writer<BufWriter<File>>>,
+    ids: BTreeMap<&'static str, u16>,
+    path: PathBuf,
+    unix_offset_ns: u64,
+    buf: Vec<u8>,
+    b64: String,
+    counts: BTreeMap<String, u64>,
+    steps: u64,
+    error: Option<String>,
+}
+
+#[derive(Serialize)]
+struct RawImageOut<'a> {
+    timestamp: Time,
+    frame_id: &'a str,
+    width: u32,
+    height: u32,
+    encoding: &'a str,
+    step: u32,
+    data: &'a str,
+}
+
+#[derive(Serialize, Clone, Copy)]
+struct Color {
+    r: f32,
+    g: f32,
+    b: f32,
+    a: f32,
+}
+
+#[derive(Serialize, Clone, Copy)]
+struct P2 {
+    x: f32,
+    y: f32,
+}
+
+#[derive(Serialize)]
+struct PointsAnn {
+    timestamp: Time,
+    #[serde(rename = "type")]
+    kind: u8,
+    points: Vec<P2>,
+    outline_color: Color,
+    outline_colors: [Color; 0],
+    fill_color: Color,
+    thickness: f32,
+}
+
+#[derive(Serialize)]
+struct TextAnn {
+    timestamp: Time,
+    position: P2,
+    text: String,
+    font_size: f32,
+    text_color: Color,
+    background_color: Color,
+}
+
+#[derive(Serialize)]
+struct Annotations {
+    circles: [u8; 0],
+    points: Vec<PointsAnn>,
+    texts: Vec<TextAnn>,
+}
+
+const KEYPOINT_COLOR: Color = Color {
+    r: 1.0,
+    g: 0.85,
+    b: 0.1,
+    a: 1.0,
+};
+const MATCH_COLOR: Color = Color {
+    r: 0.1,
+    g: 1.0,
+    b: 0.3,
+    a: 1.0,
+};
+
+fn points(t: Time, kind: u8, pts: Vec<P2>, color: Color, thickness: f32) -> PointsAnn {
+    PointsAnn {
+        timestamp: t,
+        kind,
+        points: pts,
+        outline_color: color,
+        outline_colors: [],
+        fill_color: color,
+        thickness,
+    }
+}
+
+fn outcome_name(o: StepOutcome) -> &'static str {
+    match o {
+        StepOutcome::Moved => "moved",
+        StepOutcome::Skipped => "skipped",
+        StepOutcome::Arrived => "arrived",
+    }
+}
+
+impl WriterState {
+    fn new(
+        w: mcap::Writer<BufWriter<File>>,
+        ids: BTreeMap<&'static str, u16>,
+        path: PathBuf,
+        unix_offset_ns: u64,
+    ) -> Self {
+        WriterState {
+            w: Some(w),
+            ids,
+            path,
+            unix_offset_ns,
+            buf: Vec::with_capacity(1 << 18),
+            b64: String::with_capacity(1 << 18),
+            counts: BTreeMap::new(),
+            steps: 0,
+            error: None,
+        }
+    }
+
+    fn fail(&mut self, detail: String) {
+        if self.error.is_none() {
+            self.error = Some(detail);
+        }
+        // Stop writing; the loop keeps running. The file keeps what was flushed.
+        self.w = None;
+    }
+
+    /// Writes `self.buf` to `c` at loop time `t_ns`.
+    fn emit(&mut self, c: ChannelDef, sequence: u32, t_ns: u64) {
+        let Some(&channel_id) = self.ids.get(c.topic) else {
+            return;
+        };
+        let Some(w) = self.w.as_mut() else { return };
+        let log_time = t_ns + self.unix_offset_ns;
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        match w.write_to_known_channel(&header, &self.buf) {
+            Ok(()) => *self.counts.entry(c.topic.to_string()).or_insert(0) += 1,
+            Err(e) => self.fail(format!("{}: {e}", c.topic)),
+        }
+    }
+
+    fn json<T: Serialize>(&mut self, c: ChannelDef, sequence: u32, t_ns: u64, msg: &T) {
+        self.buf.clear();
+        if let Err(e) = serde_json::to_writer(&mut self.buf, msg) {
+            self.fail(format!("{}: encoding: {e}", c.topic));
+            return;
+        }
+        self.emit(c, sequence, t_ns);
+    }
+
+    fn image(&mut self, c: ChannelDef, sequence: u32, t_ns: u64, frame: &Frame, id: &str) {
+        self.b64.clear();
+        base64::encode_into(&frame.rgb, &mut self.b64);
+        let msg = RawImageOut {
+            timestamp: Time::from_nanos(t_ns + self.unix_offset_ns),
+            frame_id: id,
+            width: frame.width,
+            height: frame.height,
+            encoding: "rgb8",
+            step: frame.width * 3,
+            data: &self.b64,
+        };
+        self.buf.clear();
+        if let Err(e) = serde_json::to_writer(&mut self.buf, &msg) {
+            self.fail(format!("{}: encoding: {e}", c.topic));
+            return;
+        }
+        self.emit(c, sequence, t_ns);
+    }
+
+    fn step(&mut self, s: &StepSlot) {
+        let t = s.record.t0.as_nanos();
+        let ts = Time::from_nanos(t + self.unix_offset_ns);
+        let (seq, ep, step) = (s.sequence, s.episode, s.record.step);
+        self.image(schema::CAMERA_IMAGE, seq, t, &s.frame, "camera");
+        if s.record.step == 0 {
+            // The goal's keypoints are known once the loop extracted them (step 0).
+            let kps = s
+                .goal_keypoints
+                .iter()
+                .map(|k| P2 { x: k[0], y: k[1] })
+                .collect();
+            let ann = Annotations {
+                circles: [],
+                points: vec![points(ts, 1, kps, KEYPOINT_COLOR, 3.0)],
+                texts: vec![],
+            };
+            self.json(schema::GOAL_ANNOTATIONS, seq, t, &ann);
+        }
+
+        let kps = s
+            .keypoints
+            .iter()
+            .map(|k| P2 { x: k[0], y: k[1] })
+            .collect();
+        let lines = s
+            .matches
+            .iter()
+            .flat_map(|m| [P2 { x: m[0], y: m[1] }, P2 { x: m[2], y: m[3] }])
+            .collect();
+        let ann = Annotations {
+            circles: [],
+            points: vec![
+                points(ts, 1, kps, KEYPOINT_COLOR, 3.0),
+                points(ts, 4, lines, MATCH_COLOR, 1.0),
+            ],
+            texts: vec![TextAnn {
+                timestamp: ts,
+                position: P2 { x: 2.0, y: 10.0 },
+                text: format!(
+                    "ep {ep} step {step}  n_match {}  w_global {:.2}",
+                    s.record.n_match, s.record.w_global
+                ),
+                font_size: 9.0,
+                text_color: Color {
+                    r: 1.0,
+                    g: 1.0,
+                    b: 1.0,
+                    a: 1.0,
+                },
+                background_color: Color {
+                    r: 0.0,
+                    g: 0.0,
+                    b: 0.0,
+                    a: 0.6,
+                },
+            }],
+        };
+        self.json(schema::CAMERA_ANNOTATIONS, seq, t, &ann);
+
+        let out = &s.record.output;
+        let w = s.record.w_global;
+        let policy = schema::PolicyMsg {
+            episode: ep,
+            step,
+            t0_ns: t,
+            action: out.greedy_action().name().into(),
+            logits: out.logits,
+            value: out.value,
+            n_match: s.record.n_match,
+            w_global: w.is_finite().then_some(w),
+            outcome: outcome_name(s.outcome).into(),
+        };
+        self.json(schema::POLICY, seq, t, &policy);
+
+        let ns = |st: Stage| s.record.stage_ns[st as usize];
+        let lat = schema::LatencyMsg {
+            episode: ep,
+            step,
+            capture_ns: ns(Stage::Capture),
+            extract_ns: ns(Stage::Extract),
+            match_ns: ns(Stage::Match),
+            policy_ns: ns(Stage::Policy),
+            command_ns: ns(Stage::Command),
+            work_ns: ns(Stage::Work),
+            jitter_ns: s.record.jitter_ns,
+        };
+        self.json(schema::LATENCY, seq, t, &lat);
+
+        let cmd = schema::CommandMsg {
+            episode: ep,
+            step,
+            action: s.record.action.map(|a: Action| a.name().to_string()),
+        };
+        self.json(schema::COMMAND, seq, t, &cmd);
+
+        let fb = schema::FeedbackMsg {
+            episode: ep,
+            step,
+            distance_m: s.motion.distance_m,
+            yaw_rad: s.motion.yaw_rad,
+            collided: s.motion.collided,
+            healthy: s.status.healthy,
+            moving: s.status.moving,
+            error_bits: s.status.error_bits,
+        };
+        self.json(schema::FEEDBACK, seq, t, &fb);
+
+        if let Some(p) = s.pose {
+            let (half_s, half_c) = (p.yaw / 2.0).sin_cos();
+            let pose = serde_json::json!({
+                "timestamp": ts,
+                "frame_id": "map",
+                "pose": {
+                    "position": {"x": p.x, "y": p.y, "z": 0.0},
+                    "orientation": {"x": 0.0, "y": 0.0, "z": half_s, "w": half_c},
+                },
+            });
+            self.json(schema::SIM_POSE, seq, t, &pose);
+        }
+
+        if self.ids.contains_key(schema::CAN.topic) {
+            let frames: Vec<serde_json::Value> = s
+                .can
+                .iter()
+                .map(|f| {
+                    let hex: String = f.data[..f.len as usize]
+                        .iter()
+                        .map(|b| format!("{b:02x}"))
+                        .collect();
+                    serde_json::json!({"t_ns": f.t_ns, "id": f.id, "rtr": f.rtr, "data": hex, "sender": f.sender})
+                })
+                .collect();
+            let msg = serde_json::json!({"episode": ep, "step": step, "overflow": s.can_overflow, "frames": frames});
+            self.json(schema::CAN, seq, t, &msg);
+        }
+        self.steps += 1;
+    }
+
+    fn episode(&mut self, e: &EpisodeStart) {
+        let seq = e
+            .info
+            .get("sequence_start")
+            .and_then(|v| v.as_u64())
+            .unwrap_or(0) as u32;
+        let msg = schema::EpisodeMsg {
+            index: e.index,
+            sequence_start: seq,
+            info: e.info.clone(),
+        };
+        self.json(schema::EPISODE_START, seq, e.t_ns, &msg);
+        self.image(schema::GOAL_IMAGE, seq, e.t_ns, &e.goal, "goal");
+    }
+
+    fn flush(&mut self) {
+        if let Some(w) = self.w.as_mut() {
+            if let Err(e) = w.flush() {
+                self.fail(format!("flushing: {e}"));
+            }
+        }
+    }
+
+    fn finish(mut self, dropped: u64) -> Result<RecordReport, RecordError> {
+        let path = self.path.clone();
+        if let Some(err) = self.error.take() {
+            return Err(RecordError::Write { path, detail: err });
+        }
+        let Some(mut w) = self.w.take() else {
+            return Err(RecordError::Write {
+                path,
+                detail: "writer closed".into(),
+            });
+        };
+        let err = |e: mcap::McapError| RecordError::Write {
+            path: self.path.clone(),
+            detail: e.to_string(),
+        };
+        let mut result = BTreeMap::new();
+        result.insert("steps_recorded".to_string(), self.steps.to_string());
+        result.insert("steps_dropped".to_string(), dropped.to_string());
+        for (k, v) in &self.counts {
+            result.insert(format!("messages{k}"), v.to_string());
+        }
+        w.write_metadata(&mcap::records::Metadata {
+            name: schema::METADATA_RESULT.into(),
+            metadata: result,
+        })
+        .map_err(err)?;
+        w.finish().map_err(err)?;
+        let file = w.into_inner();
+        let bytes = file
+            .into_inner()
+            .map_err(|e| RecordError::Write {
+                path: self.path.clone(),
+                detail: e.error().to_string(),
+            })?
+            .metadata()
+            .map(|m| m.len())
+            .unwrap_or(0);
+        Ok(RecordReport {
+            path: self.path.clone(),
+            steps_recorded: self.steps,
+            steps_dropped: dropped,
+            messages: self.counts.clone(),
+            bytes,
+        })
+    }
+}
+
+fn writer_thread(
+    mut st: WriterState,
+    rx: Receiver<Msg>,
+    shared: Arc<Shared>,
+    flush_every: Duration,
+) -> Result<RecordReport, RecordError> {
+    let mut last_flush = std::time::Instant::now();
+    loop {
+        match rx.recv_timeout(flush_every) {
+            Ok(Msg::Step(slot)) => {
+                st.step(&slot);
+                shared
+                    .pool
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push(slot);
+            }
+            Ok(Msg::Episode(e)) => st.episode(&e),
+            Ok(Msg::EpisodeEnd(t, r)) => {
+                let seq = r.index;
+                st.json(schema::EPISODE_RESULT, seq, t, &r);
+                // Episode boundaries are natural chunk boundaries.
+                st.flush();
+                last_flush = std::time::Instant::now();
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if last_flush.elapsed() >= flush_every {
+            st.flush();
+            last_flush = std::time::Instant::now();
+        }
+    }
+    let dropped = shared.dropped.load(Ordering::Relaxed);
+    st.finish(dropped)
+}

@@ -1,0 +1,117 @@
+#!/usr/bin/env python3
+"""Independent reader check of a kprl MCAP recording (used by tests/record_replay.rs).
+
+Reads FILE with the `mcap` package from PyPI (not kprl's reader) and prints one JSON object:
+per-channel schema name/encoding, message encoding, message count, first/last log_time,
+whether log times are non-decreasing in file order, plus the metadata records and a list of
+problems found while decoding messages. With --truncated the file may lack its summary and
+footer (a killed run): records are streamed until the torn tail.
+
+Exit 3 when the `mcap` package is missing (the caller skips with a message).
+"""
+import base64
+import json
+import sys
+
+try:
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Message, Metadata, Schema
+except ImportError:
+    print("python package `mcap` is not installed (pip install mcap)", file=sys.stderr)
+    sys.exit(3)
+
+
+def main():
+    path = sys.argv[1]
+    truncated = "--truncated" in sys.argv[2:]
+    out = {"channels": {}, "metadata": {}, "problems": [], "summary": None, "stream_error": None}
+    schemas, channels = {}, {}
+    last_t = {}
+    by_seq = {}
+
+    def on_message(ch, sc, msg):
+        topic = ch.topic
+        c = out["channels"].setdefault(
+            topic,
+            {
+                "schema": sc.name if sc else None,
+                "schema_encoding": sc.encoding if sc else None,
+                "encoding": ch.message_encoding,
+                "count": 0,
+                "first_log_time": msg.log_time,
+                "last_log_time": msg.log_time,
+                "monotonic": True,
+            },
+        )
+        c["count"] += 1
+        if msg.log_time < last_t.get(topic, 0):
+            c["monotonic"] = False
+        last_t[topic] = msg.log_time
+        c["first_log_time"] = min(c["first_log_time"], msg.log_time)
+        c["last_log_time"] = max(c["last_log_time"], msg.log_time)
+        try:
+            body = json.loads(msg.data)
+        except ValueError as e:
+            out["problems"].append(f"{topic} seq {msg.sequence}: not JSON: {e}")
+            return
+        if topic in ("/camera/image", "/goal/image"):
+            data = base64.b64decode(body["data"])
+            if body["encoding"] != "rgb8" or len(data) != body["width"] * body["height"] * 3:
+                out["problems"].append(f"{topic} seq {msg.sequence}: bad image")
+            ts = body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"]
+            if ts != msg.log_time:
+                out["problems"].append(f"{topic} seq {msg.sequence}: timestamp != log_time")
+        if topic in ("/camera/image", "/policy", "/latency", "/base/command", "/base/feedback", "/sim/pose"):
+            by_seq.setdefault(msg.sequence, {})[topic] = msg.log_time
+        if topic == "/policy":
+            if len(body["logits"]) != 3 or body["action"] not in ("forward", "left", "right"):
+                out["problems"].append(f"/policy seq {msg.sequence}: bad body")
+        if topic == "/camera/annotations":
+            if not body["points"] or body["points"][0]["type"] != 1:
+                out["problems"].append(f"/camera/annotations seq {msg.sequence}: no keypoints")
+
+    with open(path, "rb") as f:
+        if not truncated:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                out["problems"].append("no summary section")
+            else:
+                st = summary.statistics
+                out["summary"] = {
+                    "message_count": st.message_count,
+                    "chunk_count": st.chunk_count,
+                    "channel_message_counts": {
+                        summary.channels[cid].topic: n for cid, n in st.channel_message_counts.items()
+                    },
+                }
+            for m in reader.iter_metadata():
+                out["metadata"][m.name] = dict(m.metadata)
+            for sc, ch, msg in reader.iter_messages(log_time_order=False):
+                on_message(ch, sc, msg)
+        else:
+            try:
+                for rec in StreamReader(f, skip_magic=False).records:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = rec
+                    elif isinstance(rec, Metadata):
+                        out["metadata"][rec.name] = dict(rec.metadata)
+                    elif isinstance(rec, Message):
+                        ch = channels[rec.channel_id]
+                        on_message(ch, schemas.get(ch.schema_id), rec)
+            except Exception as e:  # the torn tail of a killed run
+                out["stream_error"] = f"{type(e).__name__}: {e}"
+
+    # All per-step channels of one step carry the same log time (the capture time t0).
+    for seq, topics in by_seq.items():
+        if len(set(topics.values())) != 1:
+            out["problems"].append(f"seq {seq}: per-step channels disagree on log_time")
+    out["steps_with_all_channels"] = sum(1 for t in by_seq.values() if "/camera/image" in t and "/policy" in t)
+    print(json.dumps(out, indent=1, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
