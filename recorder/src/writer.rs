@@ -27,7 +27,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -107,6 +107,10 @@ pub struct StepSlot {
 
 impl StepSlot {
     fn new(cfg: &RecorderConfig) -> Box<Self> {
+        let mut frame = Frame::new(cfg.width, cfg.height);
+        // Touch every page now (a fresh zeroed buffer is mapped lazily), so the first copy
+        // into this slot on the loop thread takes no page faults.
+        std::hint::black_box(&mut frame.rgb[..]).fill(0);
         Box::new(StepSlot {
             sequence: 0,
             episode: 0,
@@ -114,7 +118,7 @@ impl StepSlot {
             outcome: StepOutcome::Moved,
             motion: MotionReport::default(),
             status: BaseStatus::default(),
-            frame: Frame::new(cfg.width, cfg.height),
+            frame,
             keypoints: HVec::new(),
             goal_keypoints: HVec::new(),
             matches: HVec::new(),
@@ -807,15 +811,36 @@ impl WriterState {
     }
 }
 
+/// Lowers the calling thread's CPU priority by 5 nice levels (Linux): on a busy machine the
+/// control loop, not the recorder, should get the core.
+fn lower_thread_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: plain syscalls on the calling thread's own id; no memory is passed.
+    unsafe {
+        let tid = libc::gettid() as libc::id_t;
+        *libc::__errno_location() = 0;
+        let cur = libc::getpriority(libc::PRIO_PROCESS, tid);
+        if *libc::__errno_location() == 0 {
+            let _ = libc::setpriority(libc::PRIO_PROCESS, tid, (cur + 5).min(19));
+        }
+    }
+}
+
+/// The writer polls the queue instead of blocking on it: a blocked receiver would make every
+/// `try_send` on the loop thread a futex wake-up (a syscall, and often a preemption of the
+/// loop by the freshly woken writer). Polling keeps the loop side a lock-free push.
+const POLL: Duration = Duration::from_millis(5);
+
 fn writer_thread(
     mut st: WriterState,
     rx: Receiver<Msg>,
     shared: Arc<Shared>,
     flush_every: Duration,
 ) -> Result<RecordReport, RecordError> {
+    lower_thread_priority();
     let mut last_flush = std::time::Instant::now();
     loop {
-        match rx.recv_timeout(flush_every) {
+        match rx.try_recv() {
             Ok(Msg::Step(slot)) => {
                 st.step(&slot);
                 shared
@@ -832,8 +857,8 @@ fn writer_thread(
                 st.flush();
                 last_flush = std::time::Instant::now();
             }
-            Err(RecvTimeoutError::Timeout) => {}
-            Err(RecvTimeoutError::Disconnected) => break,
+            Err(TryRecvError::Empty) => std::thread::sleep(POLL),
+            Err(TryRecvError::Disconnected) => break,
         }
         if last_flush.elapsed() >= flush_every {
             st.flush();
