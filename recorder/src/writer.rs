@@ -167,6 +167,9 @@ pub struct RecordReport {
 }
 
 struct Shared {
+    // Boxed: a slot (~2 KB of fixed arrays besides the frame) moves between the pool, the
+    // queue and the writer as one pointer.
+    #[allow(clippy::vec_box)]
     pool: Mutex<Vec<Box<StepSlot>>>,
     /// Steps dropped by the loop side (read by the writer for the final metadata).
     dropped: AtomicU64,
