@@ -49,19 +49,34 @@ pub fn run_metadata(d: &RunDescription<'_>) -> Result<BTreeMap<String, String>> 
     Ok(m)
 }
 
+/// How raw CAN frames get into a recording.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CanRecording {
+    None,
+    /// With each step, from the in-process bus's log (`--via-can`).
+    PerStep,
+    /// In batches from a [`CanMonitor`] thread (a robot's SocketCAN bus).
+    Monitor,
+}
+
 /// Opens the recording with the binary's defaults.
 pub fn open_recorder(
     path: &Path,
     width: u32,
     height: u32,
     sim_pose: bool,
-    can: bool,
+    can: CanRecording,
     meta: BTreeMap<String, String>,
     now_ns: u64,
 ) -> Result<Recorder> {
     let mut cfg = RecorderConfig::new(width, height);
     cfg.sim_pose = sim_pose;
-    cfg.can_frames_per_step = if can { 1024 } else { 0 };
+    cfg.can_frames_per_step = if can == CanRecording::PerStep {
+        1024
+    } else {
+        0
+    };
+    cfg.can_monitor = can == CanRecording::Monitor;
     let offset = recorder::unix_offset_ns(now_ns);
     let mut meta = meta;
     meta.insert("unix_offset_ns".into(), offset.to_string());
@@ -125,5 +140,82 @@ pub struct RecordSteps<'a>(pub &'a mut Recorder);
 impl runtime::control::StepObserver for RecordSteps<'_> {
     fn after_step(&mut self, view: &runtime::control::StepView<'_>) {
         self.0.record_step(view, None, |_| {});
+    }
+}
+
+/// Records every frame on a CAN bus from a second endpoint (on SocketCAN: a second raw
+/// socket on the interface, which sees the frames the loop's socket sends as well as the
+/// drives' frames). Runs on its own thread; the control loop is not involved.
+pub struct CanMonitor {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<u64>>,
+}
+
+impl CanMonitor {
+    /// Starts reading `bus` and sending batches (at most every 50 ms) to `sink`. `name` is the
+    /// `sender` recorded with each frame (a monitor cannot tell who sent a frame).
+    pub fn start<B: drivers::CanBus + Send + 'static>(
+        mut bus: B,
+        sink: recorder::CanSink,
+        name: &'static str,
+    ) -> std::io::Result<CanMonitor> {
+        use std::sync::atomic::Ordering;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("kprl-can-monitor".into())
+            .spawn(move || {
+                let mut batch = Vec::with_capacity(256);
+                let mut sent_at = std::time::Instant::now();
+                let mut frames = 0u64;
+                let period = std::time::Duration::from_millis(50);
+                while !flag.load(Ordering::Relaxed) {
+                    match bus.recv_timeout(std::time::Duration::from_millis(10)) {
+                        Ok(Some(f)) => {
+                            let mut data = [0; 8];
+                            data[..f.data().len()].copy_from_slice(f.data());
+                            batch.push(recorder::CanRecord {
+                                t_ns: f.timestamp().as_nanos(),
+                                id: f.id(),
+                                rtr: f.is_remote(),
+                                len: f.data().len() as u8,
+                                data,
+                                sender: name,
+                            });
+                            frames += 1;
+                        }
+                        Ok(None) => {}
+                        // Bus-off or down: keep trying at a gentle pace; the loop reports it.
+                        Err(_) => std::thread::sleep(period),
+                    }
+                    if !batch.is_empty() && (sent_at.elapsed() >= period || batch.len() >= 256) {
+                        sink.send(std::mem::replace(&mut batch, Vec::with_capacity(256)));
+                        sent_at = std::time::Instant::now();
+                    }
+                }
+                if !batch.is_empty() {
+                    sink.send(batch);
+                }
+                frames
+            })?;
+        Ok(CanMonitor {
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// Stops the thread after it has queued what it read; returns the number of frames read.
+    pub fn stop(mut self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0)
+    }
+}
+
+impl Drop for CanMonitor {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }

@@ -26,8 +26,8 @@ pub mod writer;
 
 pub use read::{RecordedEpisode, RecordedStep, Recording};
 pub use writer::{
-    unix_offset_ns, CanRecord, EpisodeStart, Pose2, RecordReport, Recorder, RecorderConfig,
-    StepSlot,
+    unix_offset_ns, CanRecord, CanSink, EpisodeStart, Pose2, RecordReport, Recorder,
+    RecorderConfig, StepSlot,
 };
 
 use std::path::PathBuf;

@@ -35,7 +35,7 @@ const BASE_COMMAND: &str = r#"{"title":"kprl.BaseCommand","type":"object","prope
 
 const BASE_FEEDBACK: &str = r#"{"title":"kprl.BaseFeedback","type":"object","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"distance_m":{"type":"number"},"yaw_rad":{"type":"number"},"collided":{"type":"boolean"},"healthy":{"type":"boolean"},"moving":{"type":"boolean"},"error_bits":{"type":"integer"}}}"#;
 
-const CAN_FRAMES: &str = r#"{"title":"kprl.CanFrames","type":"object","description":"raw CAN frames that completed on the wire during one step","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"overflow":{"type":"integer","description":"frames not recorded (slot full)"},"frames":{"type":"array","items":{"type":"object","properties":{"t_ns":{"type":"integer"},"id":{"type":"integer"},"rtr":{"type":"boolean"},"data":{"type":"string","description":"hex"},"sender":{"type":"string"}}}}}}"#;
+const CAN_FRAMES: &str = r#"{"title":"kprl.CanFrames","type":"object","description":"raw CAN frames: those that completed on the wire during one step (--via-can), or a batch from the bus monitor (robot; step null)","properties":{"episode":{"type":"integer"},"step":{"type":["integer","null"]},"overflow":{"type":"integer","description":"frames not recorded (slot full)"},"frames":{"type":"array","items":{"type":"object","properties":{"t_ns":{"type":"integer"},"id":{"type":"integer"},"rtr":{"type":"boolean"},"data":{"type":"string","description":"hex"},"sender":{"type":"string"}}}}}}"#;
 
 const EPISODE: &str = r#"{"title":"kprl.Episode","type":"object","properties":{"index":{"type":"integer"},"sequence_start":{"type":"integer"},"info":{"type":"object","description":"backend-specific episode description (simulator: start and goal pose)"}}}"#;
 

@@ -26,7 +26,7 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -44,8 +44,10 @@ pub struct RecorderConfig {
     pub flush_every: Duration,
     /// Target uncompressed chunk size in bytes.
     pub chunk_size: u64,
-    /// Raw CAN frames recorded per step at most (0: no CAN channel).
+    /// Raw CAN frames recorded per step at most (0: none per step).
     pub can_frames_per_step: usize,
+    /// Raw CAN frames arrive in batches from a bus monitor thread ([`Recorder::can_sink`]).
+    pub can_monitor: bool,
     /// Record ground-truth pose (simulator).
     pub sim_pose: bool,
 }
@@ -59,6 +61,7 @@ impl RecorderConfig {
             flush_every: Duration::from_millis(500),
             chunk_size: 1 << 20,
             can_frames_per_step: 0,
+            can_monitor: false,
             sim_pose: false,
         }
     }
@@ -154,6 +157,32 @@ enum Msg {
     Step(Box<StepSlot>),
     Episode(Box<EpisodeStart>),
     EpisodeEnd(u64, schema::EpisodeEndMsg),
+    /// Frames from a bus monitor thread, not tied to a step.
+    Can(u32, Vec<CanRecord>),
+    Finish,
+}
+
+/// Hands raw CAN frames from a bus monitor thread to the writer (cheap to clone, `Send`).
+/// Never blocks: when the queue is full the batch is dropped and counted.
+#[derive(Clone)]
+pub struct CanSink {
+    tx: SyncSender<Msg>,
+    shared: Arc<Shared>,
+}
+
+impl CanSink {
+    /// Queues `frames`; returns false (and counts them) when they were dropped.
+    pub fn send(&self, frames: Vec<CanRecord>) -> bool {
+        let n = frames.len() as u64;
+        let episode = self.shared.episode.load(Ordering::Relaxed);
+        match self.tx.try_send(Msg::Can(episode, frames)) {
+            Ok(()) => true,
+            Err(_) => {
+                self.shared.can_dropped.fetch_add(n, Ordering::Relaxed);
+                false
+            }
+        }
+    }
 }
 
 /// Messages written per channel, drops and the file, after [`Recorder::finish`].
@@ -173,6 +202,10 @@ struct Shared {
     pool: Mutex<Vec<Box<StepSlot>>>,
     /// Steps dropped by the loop side (read by the writer for the final metadata).
     dropped: AtomicU64,
+    /// CAN frames from a monitor dropped because the queue was full.
+    can_dropped: AtomicU64,
+    /// Current episode (for monitor batches).
+    episode: AtomicU32,
 }
 
 /// The loop-side handle. See the module docs.
@@ -230,7 +263,9 @@ impl Recorder {
         let mut ids = BTreeMap::new();
         for c in schema::ALL_CHANNELS {
             if (c.topic == schema::SIM_POSE.topic && !cfg.sim_pose)
-                || (c.topic == schema::CAN.topic && cfg.can_frames_per_step == 0)
+                || (c.topic == schema::CAN.topic
+                    && cfg.can_frames_per_step == 0
+                    && !cfg.can_monitor)
             {
                 continue;
             }
@@ -250,6 +285,8 @@ impl Recorder {
         let shared = Arc::new(Shared {
             pool: Mutex::new((0..n_slots).map(|_| StepSlot::new(&cfg)).collect()),
             dropped: AtomicU64::new(0),
+            can_dropped: AtomicU64::new(0),
+            episode: AtomicU32::new(0),
         });
         let (tx, rx) = mpsc::sync_channel(cfg.queue_len);
         let thread = {
@@ -297,6 +334,14 @@ impl Recorder {
         self.shared.dropped.fetch_add(1, Ordering::Relaxed);
     }
 
+    /// A sender for a CAN bus monitor thread (see [`CanSink`]); `None` after a failure.
+    pub fn can_sink(&self) -> Option<CanSink> {
+        self.tx.as_ref().map(|tx| CanSink {
+            tx: tx.clone(),
+            shared: self.shared.clone(),
+        })
+    }
+
     /// Steps handed to the writer so far.
     pub fn sent(&self) -> u64 {
         self.sent
@@ -306,6 +351,7 @@ impl Recorder {
     /// the queue has room (between episodes only; never dropped).
     pub fn begin_episode(&mut self, mut ep: EpisodeStart) {
         self.episode = ep.index;
+        self.shared.episode.store(ep.index, Ordering::Relaxed);
         ep.info = match ep.info {
             serde_json::Value::Object(mut m) => {
                 m.insert("sequence_start".into(), self.sequence.into());
@@ -409,7 +455,11 @@ impl Recorder {
     /// Drains the queue, writes the `kprl.recording` metadata and the MCAP summary and footer,
     /// and closes the file.
     pub fn finish(mut self) -> Result<RecordReport, RecordError> {
-        self.tx = None; // closes the channel: the writer drains and finishes
+        // An explicit Finish (not just closing the channel): a CanSink clone may still hold a
+        // sender. Everything queued before it is written first.
+        if let Some(tx) = self.tx.take() {
+            let _ = tx.send(Msg::Finish);
+        }
         let thread = self.thread.take().expect("finish consumes the recorder");
         let mut report = thread.join().map_err(|_| RecordError::Write {
             path: self.path.clone(),
@@ -423,7 +473,9 @@ impl Recorder {
 impl Drop for Recorder {
     fn drop(&mut self) {
         // Dropped without finish (an error path): still close the file properly.
-        self.tx = None;
+        if let Some(tx) = self.tx.take() {
+            let _ = tx.send(Msg::Finish);
+        }
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -726,22 +778,34 @@ impl WriterState {
             self.json(schema::SIM_POSE, seq, t, &pose);
         }
 
-        if self.ids.contains_key(schema::CAN.topic) {
-            let frames: Vec<serde_json::Value> = s
-                .can
-                .iter()
-                .map(|f| {
-                    let hex: String = f.data[..f.len as usize]
-                        .iter()
-                        .map(|b| format!("{b:02x}"))
-                        .collect();
-                    serde_json::json!({"t_ns": f.t_ns, "id": f.id, "rtr": f.rtr, "data": hex, "sender": f.sender})
-                })
-                .collect();
-            let msg = serde_json::json!({"episode": ep, "step": step, "overflow": s.can_overflow, "frames": frames});
-            self.json(schema::CAN, seq, t, &msg);
+        if s.can.capacity() > 0 {
+            self.can(seq, t, ep, Some(step), s.can_overflow, &s.can);
         }
         self.steps += 1;
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn can(
+        &mut self,
+        seq: u32,
+        t: u64,
+        ep: u32,
+        step: Option<u32>,
+        overflow: u32,
+        frames: &[CanRecord],
+    ) {
+        let frames: Vec<serde_json::Value> = frames
+            .iter()
+            .map(|f| {
+                let hex: String = f.data[..f.len as usize]
+                    .iter()
+                    .map(|b| format!("{b:02x}"))
+                    .collect();
+                serde_json::json!({"t_ns": f.t_ns, "id": f.id, "rtr": f.rtr, "data": hex, "sender": f.sender})
+            })
+            .collect();
+        let msg = serde_json::json!({"episode": ep, "step": step, "overflow": overflow, "frames": frames});
+        self.json(schema::CAN, seq, t, &msg);
     }
 
     fn episode(&mut self, e: &EpisodeStart) {
@@ -767,7 +831,7 @@ impl WriterState {
         }
     }
 
-    fn finish(mut self, dropped: u64) -> Result<RecordReport, RecordError> {
+    fn finish(mut self, dropped: u64, can_dropped: u64) -> Result<RecordReport, RecordError> {
         let path = self.path.clone();
         if let Some(err) = self.error.take() {
             return Err(RecordError::Write { path, detail: err });
@@ -785,6 +849,9 @@ impl WriterState {
         let mut result = BTreeMap::new();
         result.insert("steps_recorded".to_string(), self.steps.to_string());
         result.insert("steps_dropped".to_string(), dropped.to_string());
+        if self.ids.contains_key(schema::CAN.topic) {
+            result.insert("can_frames_dropped".to_string(), can_dropped.to_string());
+        }
         for (k, v) in &self.counts {
             result.insert(format!("messages{k}"), v.to_string());
         }
@@ -860,8 +927,13 @@ fn writer_thread(
                 st.flush();
                 last_flush = std::time::Instant::now();
             }
+            Ok(Msg::Can(ep, frames)) => {
+                if let Some(first) = frames.first() {
+                    st.can(0, first.t_ns, ep, None, 0, &frames);
+                }
+            }
+            Ok(Msg::Finish) | Err(TryRecvError::Disconnected) => break,
             Err(TryRecvError::Empty) => std::thread::sleep(POLL),
-            Err(TryRecvError::Disconnected) => break,
         }
         if last_flush.elapsed() >= flush_every {
             st.flush();
@@ -869,5 +941,6 @@ fn writer_thread(
         }
     }
     let dropped = shared.dropped.load(Ordering::Relaxed);
-    st.finish(dropped)
+    let can_dropped = shared.can_dropped.load(Ordering::Relaxed);
+    st.finish(dropped, can_dropped)
 }

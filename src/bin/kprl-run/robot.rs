@@ -63,10 +63,33 @@ pub fn run(
             })
             .map_err(Failure::config)?;
             Some(
-                kprl::record::open_recorder(path, w, h, false, false, meta, lp.clock.now().0)
-                    .map_err(Failure::config)?,
+                kprl::record::open_recorder(
+                    path,
+                    w,
+                    h,
+                    false,
+                    kprl::record::CanRecording::Monitor,
+                    meta,
+                    lp.clock.now().0,
+                )
+                .map_err(Failure::config)?,
             )
         }
+        None => None,
+    };
+    // Raw CAN frames: a second socket on the interface sees the loop's frames and the drives'.
+    let monitor = match rec.as_ref().and_then(|r| r.can_sink()) {
+        Some(sink) => match drivers::socketcan_bus::SocketCanBus::open(iface, lp.clock.clone()) {
+            Ok(bus) => kprl::record::CanMonitor::start(bus, sink, "monitor")
+                .map_err(|e| {
+                    eprintln!("kprl-run: warning: {iface}: not recording raw CAN frames: {e}")
+                })
+                .ok(),
+            Err(e) => {
+                eprintln!("kprl-run: warning: {iface}: not recording raw CAN frames: {e}");
+                None
+            }
+        },
         None => None,
     };
     let mut results = Vec::new();
@@ -126,6 +149,9 @@ pub fn run(
     let mut summary = summary_for(
         iface, "robot", &ext_name, &pol_name, cfg, results, &lp.stats,
     );
+    if let Some(m) = monitor {
+        m.stop();
+    }
     if let (Some(r), Some(path)) = (rec, &args.record) {
         summary.recording = Some(kprl::record::RecordingSummary::from_result(
             path,

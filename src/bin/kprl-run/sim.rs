@@ -204,7 +204,11 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                 width,
                 height,
                 true,
-                args.via_can,
+                if args.via_can {
+                    kprl::record::CanRecording::PerStep
+                } else {
+                    kprl::record::CanRecording::None
+                },
                 meta,
                 lp.clock.now().as_nanos(),
             )
