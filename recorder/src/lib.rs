@@ -35,7 +35,8 @@ use std::path::PathBuf;
 /// Recording errors (writer side).
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
-    #[error("{}: cannot create the recording: {source}; check that the directory exists and is writable", path.display())]
+    // The io error is the source: anyhow's `{:#}` prints it after this text.
+    #[error("{}: cannot create the recording (check that the directory exists and is writable)", path.display())]
     Create {
         path: PathBuf,
         source: std::io::Error,
@@ -47,7 +48,7 @@ pub enum RecordError {
 /// Errors reading a recording back.
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
-    #[error("{}: cannot read the recording: {source}; record one with `kprl-run --record FILE`", path.display())]
+    #[error("{}: cannot read the recording (record one with `kprl-run --record FILE`)", path.display())]
     Open {
         path: PathBuf,
         source: std::io::Error,

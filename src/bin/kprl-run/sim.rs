@@ -184,10 +184,6 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
     )
     .context("building the control loop")
     .map_err(Failure::config)?;
-    eprintln!(
-        "kprl-run: running {} episode(s) on the simulator ({world}); Ctrl-C stops the base and exits",
-        eps.len()
-    );
     let mut rec = match &args.record {
         Some(path) => {
             let meta = kprl::record::run_metadata(&RunDescription {
@@ -220,6 +216,10 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         }
         None => None,
     };
+    eprintln!(
+        "kprl-run: running {} episode(s) on the simulator ({world}); Ctrl-C stops the base and exits",
+        eps.len()
+    );
     let mut goal = Frame::new(width, height);
     let mut results = Vec::new();
     let mut fault = None;
