@@ -3,6 +3,8 @@
 
 pub mod eval;
 pub mod exit;
+pub mod record;
+pub mod replay;
 pub mod robot_io;
 pub mod summary;
 pub mod train_plot;
