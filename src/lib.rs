@@ -3,6 +3,8 @@
 
 pub mod exit;
 pub mod robot_io;
+pub mod rt;
 pub mod summary;
+pub mod trace;
 pub mod via_can;
 pub mod wiring;

@@ -19,6 +19,12 @@ pub struct EpisodeResult {
     pub collisions: u32,
     /// Set when the episode ended in a fault.
     pub fault: Option<String>,
+    /// Simulator: the policy's action at each step, `F`/`L`/`R` (`kprl::trace`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actions: Option<String>,
+    /// Simulator: FNV-1a 64 over every step's exact match count, fusion weight and logits.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub trace_digest: Option<String>,
 }
 
 #[derive(Clone, Debug, Serialize)]

@@ -86,6 +86,26 @@ struct Args {
     /// Also write the run summary as JSON to this file.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
+
+    /// Simulator: run on simulated time (lockstep). Perception and policy take no time, so no
+    /// step overruns and the actions depend only on episodes and seed, not on machine speed
+    /// (stage latencies then read 0). For comparing builds, e.g. aarch64 under qemu vs x86.
+    #[arg(long)]
+    sim_clock: bool,
+
+    /// Run the loop thread SCHED_FIFO at this priority (1..=99). Without permission (not root,
+    /// no LimitRTPRIO) it warns and runs SCHED_OTHER.
+    #[arg(long, value_name = "N", allow_negative_numbers = true)]
+    rt_priority: Option<i64>,
+
+    /// Pin the loop thread to this CPU (0-based).
+    #[arg(long, value_name = "K", allow_negative_numbers = true)]
+    cpu: Option<i64>,
+
+    /// Lock all current and future memory (mlockall) so page faults cannot stall the loop.
+    /// Without permission (not root, finite LimitMEMLOCK) it warns and runs unlocked.
+    #[arg(long)]
+    mlock: bool,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -136,6 +156,7 @@ fn try_main(args: Args) -> Result<(), Failure> {
             .map_err(|e| Failure::new(ExitKind::Internal, e))?;
     }
     let loop_cfg = LoopConfig::from_config(&cfg);
+    apply_rt(&args)?;
 
     let (summary, fault) = match args.backend.as_str() {
         "sim" => sim::run(&args, &cfg, loop_cfg, stop)?,
@@ -153,6 +174,20 @@ fn try_main(args: Args) -> Result<(), Failure> {
         Some(f) => Err(f),
         None => Ok(()),
     }
+}
+
+/// `--rt-priority`, `--cpu`, `--mlock` on this (the loop) thread: a bad value is exit 2, an
+/// OS refusal a warning (`kprl::rt`).
+fn apply_rt(args: &Args) -> Result<(), Failure> {
+    let req = kprl::rt::RtRequest {
+        priority: args.rt_priority,
+        cpu: args.cpu,
+        mlock: args.mlock,
+    };
+    for report in req.apply().map_err(Failure::config)? {
+        eprintln!("kprl-run: {report}");
+    }
+    Ok(())
 }
 
 /// Config file (or defaults) with the command-line overrides applied, validated again.

@@ -26,6 +26,11 @@ pub fn run(
             "--backend {iface} needs --goal <IMAGE>: a photo taken from where the robot should end up"
         ))
     })?;
+    if args.sim_clock {
+        return Err(Failure::config(anyhow!(
+            "--sim-clock is for the simulator; a robot runs on real time"
+        )));
+    }
     if args.episode_file.is_some() {
         return Err(Failure::config(anyhow!(
             "--episode-file is for the simulator; a robot's episode is its --goal photo"

@@ -5,9 +5,10 @@ use anyhow::Context as _;
 use kprl::exit::Failure;
 use kprl::robot_io::odrive_config;
 use kprl::summary::{EpisodeResult, RunSummary};
+use kprl::trace::TracedArrival;
 use kprl::via_can::ViaCanBase;
 use kprl::wiring;
-use runtime::clock::{FastForwardClock, MonotonicClock};
+use runtime::clock::{FastForwardClock, MonotonicClock, SimClock};
 use runtime::config::Config;
 use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, MatchCountArrival, StepRecord};
 use runtime::hal::{Clock, DriveBase};
@@ -66,7 +67,10 @@ pub fn run(
     loop_cfg: LoopConfig,
     stop: Arc<AtomicBool>,
 ) -> Result<(RunSummary, Option<Failure>), Failure> {
-    if args.via_can {
+    if args.sim_clock {
+        // Lockstep: work takes no time, waits advance simulated time; deterministic.
+        run_with(args, cfg, loop_cfg, stop, SimClock::new())
+    } else if args.via_can {
         // Motions over CAN take simulated wheel time; skip the waits, keep work real-time.
         run_with(args, cfg, loop_cfg, stop, FastForwardClock::new())
     } else {
@@ -154,14 +158,17 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         }
         sim.set_episode(ep).map_err(Failure::config)?;
         sim.render_goal(&mut goal).map_err(Failure::config)?;
-        let result = if args.self_stop {
-            let mut arrival = MatchCountArrival {
-                min_matches: cfg.control.arrival_min_matches as usize,
-            };
-            lp.run_episode(&goal, &mut arrival)
-        } else {
-            lp.run_episode(&goal, &mut SimOracle(&sim))
+        let mut self_stop = MatchCountArrival {
+            min_matches: cfg.control.arrival_min_matches as usize,
         };
+        let mut oracle = SimOracle(&sim);
+        let arrival: &mut dyn ArrivalCheck = if args.self_stop {
+            &mut self_stop
+        } else {
+            &mut oracle
+        };
+        let mut traced = TracedArrival::new(arrival, loop_cfg.max_steps as usize);
+        let result = lp.run_episode(&goal, &mut traced);
         match result {
             Ok(report) => {
                 let outcome = sim.outcome().map_err(Failure::config)?;
@@ -174,6 +181,8 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                     path_length_m: report.path_length_m,
                     collisions: report.collisions,
                     fault: None,
+                    trace_digest: Some(traced.digest_hex()),
+                    actions: Some(traced.actions),
                 });
             }
             Err(e) => {
