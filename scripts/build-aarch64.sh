@@ -38,8 +38,9 @@ done
 if [ "$install_deps" = 1 ]; then
   export DEBIAN_FRONTEND=noninteractive
   apt-get update -qq
+  # qemu-user: run the result here (robot.toml below, tests/embedded.rs comparison).
   apt-get install -y -qq --no-install-recommends gcc-aarch64-linux-gnu libc6-dev-arm64-cross \
-    libclang-14-dev
+    libclang-14-dev qemu-user
   rustup target add "$TARGET"
 fi
 
