@@ -10,8 +10,12 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 const STEPS: u32 = 60;
 
+/// The placeholder models: fast, and independent of the generated XFeat files.
+const FAST_MODELS: [&str; 4] = ["--extractor", "builtin:patch", "--policy", "builtin:servo"];
+
 fn kprl_run(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+        .args(FAST_MODELS)
         .args(args)
         .output()
         .expect("spawn kprl-run")
@@ -344,6 +348,7 @@ fn sigkill_mid_episode_leaves_complete_chunks_readable_and_replayable() {
     let dir = tmp_dir();
     let path = dir.join("killed.mcap");
     let mut child = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+        .args(FAST_MODELS)
         .args([
             "--backend",
             "sim",

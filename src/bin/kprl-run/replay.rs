@@ -54,7 +54,7 @@ pub fn run(args: &Args, cli_cfg: &Config, stop: Arc<AtomicBool>) -> Result<(), F
         }
     }
     let extractor = wiring::build_extractor(&cfg).map_err(Failure::config)?;
-    let policy = wiring::build_policy(&cfg).map_err(Failure::config)?;
+    let policy = wiring::build_policy(&cfg, extractor.global_dim()).map_err(Failure::config)?;
     let ex_size = extractor.input_size();
     let g = &rec.episodes[0].goal;
     if ex_size != (g.width, g.height) {

@@ -7,10 +7,11 @@ use kprl::exit::Failure;
 use kprl::record::{RecordingSummary, RunDescription};
 use kprl::robot_io::odrive_config;
 use kprl::summary::{EpisodeResult, RunSummary};
+use kprl::trace::TracedArrival;
 use kprl::via_can::ViaCanBase;
 use kprl::wiring;
 use recorder::{CanRecord, EpisodeStart, Pose2, Recorder};
-use runtime::clock::{FastForwardClock, MonotonicClock};
+use runtime::clock::{FastForwardClock, MonotonicClock, SimClock};
 use runtime::config::Config;
 use runtime::control::{
     ArrivalCheck, ControlLoop, LoopConfig, MatchCountArrival, StepObserver, StepRecord, StepView,
@@ -71,7 +72,10 @@ pub fn run(
     loop_cfg: LoopConfig,
     stop: Arc<AtomicBool>,
 ) -> Result<(RunSummary, Option<Failure>), Failure> {
-    if args.via_can {
+    if args.sim_clock {
+        // Lockstep: work takes no time, waits advance simulated time; deterministic.
+        run_with(args, cfg, loop_cfg, stop, SimClock::new())
+    } else if args.via_can {
         // Motions over CAN take simulated wheel time; skip the waits, keep work real-time.
         run_with(args, cfg, loop_cfg, stop, FastForwardClock::new())
     } else {
@@ -257,6 +261,7 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         } else {
             &mut oracle
         };
+        let mut traced = TracedArrival::new(arrival, loop_cfg.max_steps as usize);
         let result = match rec.as_mut() {
             Some(r) => {
                 let mut obs = SimRecording {
@@ -265,9 +270,9 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                     pose: pose2(sim.pose()),
                     bus: bus.as_ref(),
                 };
-                lp.run_episode_observed(&goal, arrival, &mut obs)
+                lp.run_episode_observed(&goal, &mut traced, &mut obs)
             }
-            None => lp.run_episode(&goal, arrival),
+            None => lp.run_episode(&goal, &mut traced),
         };
         if let Some(r) = rec.as_mut() {
             let (steps, arrived, fault) = match &result {
@@ -299,6 +304,8 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                     path_length_m: report.path_length_m,
                     collisions: report.collisions,
                     fault: None,
+                    trace_digest: Some(traced.digest_hex()),
+                    actions: Some(traced.actions),
                 });
             }
             Err(e) => {
