@@ -434,6 +434,31 @@ impl std::fmt::Debug for OnnxExtractor {
     }
 }
 
+/// The ONNX file's `metadata_props` as (key, value) pairs (shared with the policy loader).
+pub(crate) fn metadata_props(model: &InferenceModel) -> Vec<(String, String)> {
+    model
+        .properties
+        .iter()
+        .filter_map(|(k, t)| {
+            let key = k.strip_prefix("onnx.metadata_props.")?;
+            let v = t.try_as_plain_ram().ok()?.to_scalar::<String>().ok()?;
+            Some((key.to_string(), v.clone()))
+        })
+        .collect()
+}
+
+/// The names of `outs`: the ONNX output names (outlet labels), else the node names.
+pub(crate) fn output_names(model: &TypedModel, outs: &[OutletId]) -> Vec<String> {
+    outs.iter()
+        .map(|o| {
+            model
+                .outlet_label(*o)
+                .map(str::to_string)
+                .unwrap_or_else(|| model.node(o.node).name.clone())
+        })
+        .collect()
+}
+
 fn shape_str(f: &TypedFact) -> String {
     format!(
         "{:?}",
@@ -455,15 +480,7 @@ impl OnnxExtractor {
             msg: format!("{e:#}"),
         };
         let model = tract_onnx::onnx().model_for_path(path).map_err(tract_err)?;
-        let props: Vec<(String, String)> = model
-            .properties
-            .iter()
-            .filter_map(|(k, t)| {
-                let key = k.strip_prefix("onnx.metadata_props.")?;
-                let v = t.try_as_plain_ram().ok()?.to_scalar::<String>().ok()?;
-                Some((key.to_string(), v.clone()))
-            })
-            .collect();
+        let props = metadata_props(&model);
         let meta = |key: &str| -> Option<String> {
             props.iter().find(|(k, _)| k == key).map(|(_, v)| v.clone())
         };
@@ -552,15 +569,7 @@ impl OnnxExtractor {
 
         // The outputs, by label.
         let outs = model.output_outlets().map_err(tract_err)?.to_vec();
-        let out_names: Vec<String> = outs
-            .iter()
-            .map(|o| {
-                model
-                    .outlet_label(*o)
-                    .map(str::to_string)
-                    .unwrap_or_else(|| model.node(o.node).name.clone())
-            })
-            .collect();
+        let out_names = output_names(&model, &outs);
         let find = |name: &'static str| out_names.iter().position(|n| n == name);
         let (wc, hc) = (w / contract::CELL, h / contract::CELL);
         let mut outputs = [None; 4];

@@ -16,6 +16,7 @@ use tract_onnx::tract_core::plan::SimpleState;
 use tract_onnx::tract_hir::infer::Factoid;
 
 use crate::features::{MATCH_FEATURE_DIM, MAX_KEYPOINTS};
+use crate::onnx_extractor::{metadata_props, output_names};
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 
 /// Names, shapes and metadata of a kprl policy ONNX file.
@@ -123,18 +124,6 @@ impl std::fmt::Debug for OnnxPolicy {
     }
 }
 
-fn read_props(model: &InferenceModel) -> Vec<(String, String)> {
-    model
-        .properties
-        .iter()
-        .filter_map(|(k, t)| {
-            let key = k.strip_prefix("onnx.metadata_props.")?;
-            let v = t.try_as_plain_ram().ok()?.to_scalar::<String>().ok()?;
-            Some((key.to_string(), v.clone()))
-        })
-        .collect()
-}
-
 impl OnnxPolicy {
     /// Loads and checks the policy at `path` for an extractor giving `global_dim`-d global
     /// descriptors.
@@ -146,7 +135,7 @@ impl OnnxPolicy {
             msg: format!("{e:#}"),
         };
         let model = tract_onnx::onnx().model_for_path(path).map_err(tract_err)?;
-        let props = read_props(&model);
+        let props = metadata_props(&model);
         let meta = |key: &str| props.iter().find(|(k, _)| k == key).map(|(_, v)| v.clone());
         match meta(contract::META_CONTRACT) {
             Some(v) if v == contract::CONTRACT_VERSION => {}
@@ -238,15 +227,7 @@ impl OnnxPolicy {
         }
         let model = model.into_optimized().map_err(tract_err)?;
         let outs = model.output_outlets().map_err(tract_err)?.to_vec();
-        let out_names: Vec<String> = outs
-            .iter()
-            .map(|o| {
-                model
-                    .outlet_label(*o)
-                    .map(str::to_string)
-                    .unwrap_or_else(|| model.node(o.node).name.clone())
-            })
-            .collect();
+        let out_names = output_names(&model, &outs);
         let mut outputs = [0; 3];
         for (slot, (name, want)) in contract::OUTPUTS
             .iter()
