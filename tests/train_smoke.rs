@@ -157,3 +157,43 @@ fn training_is_deterministic_given_the_seed() {
     assert_eq!(a, b);
     assert_eq!(wa, wb);
 }
+
+/// The imitation probe on expert rollouts: labels are the expert's (the recorded actions
+/// drove the robot, so the label mix is the oracle's), a fresh network fits its training
+/// rows well below the label prior, and the held-out report is consistent.
+#[test]
+fn imitation_probe_fits_expert_rollouts() {
+    use sim_backend::train::probe::{imitation_probe, ProbeConfig};
+    let cfg = config(4096, 0);
+    let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
+    let mut t = Trainer::new(cfg.clone(), scenes(), factory(), None).unwrap();
+    let mut data = t.collect_expert(4).unwrap();
+    let val = data.split_off(3);
+    assert_eq!(data.len(), 3);
+    assert!(data.iter().all(|c| c.len() == n_envs * t_len));
+    let pc = ProbeConfig {
+        epochs: 12,
+        lr: 3e-3,
+        batch_envs: 2,
+        max_grad_norm: 0.5,
+        seed: 5,
+    };
+    let r = imitation_probe(&data, &val, n_envs, t_len, cfg.arch, &pc).unwrap();
+    assert_eq!((r.train_rows, r.val_rows), (3 * 256, 256));
+    assert!((r.prior.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+    // The oracle both drives and turns: no action is (almost) absent from its labels.
+    assert!(r.prior.iter().all(|&p| p > 0.05), "prior {:?}", r.prior);
+    let first = &r.epochs[0];
+    let last = r.epochs.last().unwrap();
+    eprintln!(
+        "probe: prior CE {:.3}, train CE {:.3} -> {:.3}, held-out CE {:.3} acc {:.3}",
+        r.prior_val_ce, first.train_ce, last.train_ce, last.val_ce, last.val_acc
+    );
+    assert!(
+        last.train_ce < first.train_ce - 0.2,
+        "the network does not fit its training rows: {:.3} -> {:.3}",
+        first.train_ce,
+        last.train_ce
+    );
+    assert!((0.0..=1.0).contains(&last.val_acc) && last.val_ce.is_finite());
+}

@@ -47,6 +47,10 @@ enum Cmd {
         #[arg(long, default_value = "training_curve.png")]
         out: PathBuf,
     },
+    /// Imitation probe: records expert-driven rollouts once, trains fresh networks on them by
+    /// supervised learning and prints held-out cross-entropy/accuracy against the label
+    /// prior — whether the observations carry the expert's decision at all.
+    Probe(ProbeArgs),
     /// Exports a checkpoint folder to policy.onnx + policy_int8.onnx.
     Export {
         /// A folder written by kprl-train (policy.safetensors + train_config.json).
@@ -130,6 +134,37 @@ struct TrainArgs {
     no_progress: bool,
 }
 
+#[derive(clap::Args)]
+struct ProbeArgs {
+    /// Training rollouts to record (each 128 steps x 8 environments).
+    #[arg(long, default_value_t = 12)]
+    chunks: usize,
+    /// Held-out rollouts recorded after the training ones.
+    #[arg(long, default_value_t = 4)]
+    val_chunks: usize,
+    #[arg(long, default_value_t = 15)]
+    epochs: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Sequences per minibatch.
+    #[arg(long, default_value_t = 4)]
+    batch_envs: usize,
+    /// Networks to train (repeatable); default: keypointrl, global-only, local-only.
+    #[arg(long, value_enum)]
+    variant: Vec<Variant>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Episode step limit while recording (the expert needs ~30 steps).
+    #[arg(long, default_value_t = 300)]
+    max_steps: u32,
+    /// Extractor ONNX file (default: the generated XFeat).
+    #[arg(long)]
+    extractor: Option<PathBuf>,
+    /// Also write the reports as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
 fn main() {
     if let Err(e) = try_main() {
         eprintln!("kprl-train: {e:#}");
@@ -144,24 +179,20 @@ fn try_main() -> Result<()> {
     match cli.cmd {
         Some(Cmd::Plot { csv, out }) => kprl::train_plot::plot_success(&csv, &out),
         Some(Cmd::Export { dir }) => export(&dir),
+        Some(Cmd::Probe(p)) => probe(p),
         None => train(cli.train),
     }
 }
 
-fn extractor_path(a: &TrainArgs) -> Result<PathBuf> {
-    match &a.extractor {
+fn extractor_path(extractor: &Option<PathBuf>) -> Result<PathBuf> {
+    match extractor {
         Some(p) => Ok(p.clone()),
         None => Ok(kprl::xfeat_files::ensure_xfeat(&kprl::xfeat_files::repo_root())?.0),
     }
 }
 
 fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
-    let fusion = match a.variant {
-        Variant::Keypointrl => Fusion::Paper,
-        Variant::GlobalOnly => Fusion::GlobalOnly,
-        Variant::LocalOnly => Fusion::LocalOnly,
-        Variant::FixedFusion => Fusion::Fixed,
-    };
+    let fusion = fusion_of(a.variant);
     TrainConfig {
         arch: PolicyArch::new(global_dim, fusion),
         env: EnvConfig {
@@ -197,11 +228,12 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
     }
 }
 
-fn train(a: TrainArgs) -> Result<()> {
-    if a.workers == 0 || a.envs_per_worker == 0 || a.rollout == 0 {
-        bail!("--workers, --envs-per-worker and --rollout must be at least 1");
-    }
-    let ex_path = extractor_path(&a)?;
+/// The extractor file, its global descriptor size, the training scenes and a factory that
+/// loads one extractor per worker thread.
+fn environments(
+    extractor: &Option<PathBuf>,
+) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
+    let ex_path = extractor_path(extractor)?;
     let probe = OnnxExtractor::load(&ex_path, &OnnxExtractorConfig::default())
         .with_context(|| format!("loading the extractor {}", ex_path.display()))?;
     let global_dim = probe.global_dim();
@@ -212,6 +244,114 @@ fn train(a: TrainArgs) -> Result<()> {
         );
     }
     drop(probe);
+    let scenes: Vec<Arc<Scene>> = TRAIN_SCENE_SEEDS
+        .iter()
+        .map(|&s| Arc::new(Scene::generate(s)))
+        .collect();
+    let exp = ex_path.clone();
+    let factory: ExtractorFactory = Arc::new(move || {
+        OnnxExtractor::load(&exp, &OnnxExtractorConfig::default())
+            .map(|e| Box::new(e) as Box<dyn Extractor + Send>)
+            .map_err(|e| e.to_string())
+    });
+    Ok((ex_path, global_dim, scenes, factory))
+}
+
+fn fusion_of(v: Variant) -> Fusion {
+    match v {
+        Variant::Keypointrl => Fusion::Paper,
+        Variant::GlobalOnly => Fusion::GlobalOnly,
+        Variant::LocalOnly => Fusion::LocalOnly,
+        Variant::FixedFusion => Fusion::Fixed,
+    }
+}
+
+fn probe(p: ProbeArgs) -> Result<()> {
+    use sim_backend::train::probe::{imitation_probe, ProbeConfig};
+    if p.chunks == 0 || p.val_chunks == 0 || p.epochs == 0 || p.batch_envs == 0 {
+        bail!("--chunks, --val-chunks, --epochs and --batch-envs must be at least 1");
+    }
+    let (ex_path, global_dim, scenes, factory) = environments(&p.extractor)?;
+    // The default training settings (rollout 128, 8 environments), with this seed.
+    let args = Cli::parse_from(["kprl-train", "--seed", &p.seed.to_string()]).train;
+    let mut cfg = config_from_args(&args, global_dim);
+    cfg.env.max_steps = p.max_steps;
+    let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
+    let mut trainer =
+        Trainer::new(cfg.clone(), scenes, factory, None).map_err(anyhow::Error::msg)?;
+    let t0 = std::time::Instant::now();
+    let total = p.chunks + p.val_chunks;
+    eprintln!(
+        "kprl-train probe: recording {} expert rollouts ({} frames) through {}",
+        total,
+        total * n_envs * t_len,
+        ex_path.display()
+    );
+    let mut data = trainer.collect_expert(total).map_err(anyhow::Error::msg)?;
+    drop(trainer);
+    let val = data.split_off(p.chunks);
+    eprintln!(
+        "kprl-train probe: recorded in {:.0} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let variants = if p.variant.is_empty() {
+        vec![Variant::Keypointrl, Variant::GlobalOnly, Variant::LocalOnly]
+    } else {
+        p.variant.clone()
+    };
+    let pc = ProbeConfig {
+        epochs: p.epochs,
+        lr: p.lr,
+        batch_envs: p.batch_envs,
+        max_grad_norm: 0.5,
+        seed: p.seed,
+    };
+    let mut reports = Vec::new();
+    for v in variants {
+        let t1 = std::time::Instant::now();
+        let arch = PolicyArch::new(global_dim, fusion_of(v));
+        let r =
+            imitation_probe(&data, &val, n_envs, t_len, arch, &pc).map_err(anyhow::Error::msg)?;
+        println!(
+            "\n{}: {} training rows, {} held-out; expert prior F/L/R {:.2}/{:.2}/{:.2}; prior CE {:.3}, majority accuracy {:.3} ({:.0} s)",
+            r.variant,
+            r.train_rows,
+            r.val_rows,
+            r.prior[0],
+            r.prior[1],
+            r.prior[2],
+            r.prior_val_ce,
+            r.majority_val_acc,
+            t1.elapsed().as_secs_f64()
+        );
+        println!("| epoch | train CE | held-out CE | held-out acc | recall F / L / R |");
+        println!("|---|---|---|---|---|");
+        for e in &r.epochs {
+            println!(
+                "| {} | {:.3} | {:.3} | {:.3} | {:.2} / {:.2} / {:.2} |",
+                e.epoch,
+                e.train_ce,
+                e.val_ce,
+                e.val_acc,
+                e.val_recall[0],
+                e.val_recall[1],
+                e.val_recall[2]
+            );
+        }
+        reports.push(r);
+    }
+    if let Some(path) = &p.json {
+        std::fs::write(path, serde_json::to_string_pretty(&reports)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    if a.workers == 0 || a.envs_per_worker == 0 || a.rollout == 0 {
+        bail!("--workers, --envs-per-worker and --rollout must be at least 1");
+    }
+    let (ex_path, global_dim, scenes, factory) = environments(&a.extractor)?;
     let resume = a.resume && a.out.join("train_state.json").exists();
     let cfg = if resume {
         let p = a.out.join("train_config.json");
@@ -228,16 +368,6 @@ fn train(a: TrainArgs) -> Result<()> {
         config_from_args(&a, global_dim)
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let scenes: Vec<Arc<Scene>> = TRAIN_SCENE_SEEDS
-        .iter()
-        .map(|&s| Arc::new(Scene::generate(s)))
-        .collect();
-    let exp = ex_path.clone();
-    let factory: ExtractorFactory = Arc::new(move || {
-        OnnxExtractor::load(&exp, &OnnxExtractorConfig::default())
-            .map(|e| Box::new(e) as Box<dyn Extractor + Send>)
-            .map_err(|e| e.to_string())
-    });
     let mut trainer = Trainer::new(
         cfg.clone(),
         scenes,

@@ -9,6 +9,7 @@
 pub mod env;
 pub mod net;
 pub mod ppo;
+pub mod probe;
 
 pub use env::{EnvConfig, Obs, RewardKind, Worker};
 pub use net::{Net, SeqInput, SeqOutput};

@@ -135,10 +135,149 @@ pub type ExtractorFactory =
     Arc<dyn Fn() -> Result<Box<dyn Extractor + Send>, String> + Send + Sync>;
 
 /// Adam with bias correction; state kept so a run can resume exactly.
-struct Adam {
+pub(super) struct Adam {
     m: Vec<Tensor>,
     v: Vec<Tensor>,
     step: u64,
+}
+
+impl Adam {
+    pub(super) fn zeros(vars: &[(&'static str, Var)]) -> CResult<Self> {
+        let zeros = |v: &Var| Tensor::zeros(v.shape(), DType::F32, &Device::Cpu);
+        Ok(Adam {
+            m: vars.iter().map(|(_, v)| zeros(v)).collect::<CResult<_>>()?,
+            v: vars.iter().map(|(_, v)| zeros(v)).collect::<CResult<_>>()?,
+            step: 0,
+        })
+    }
+
+    /// Backprop `loss`, clip the global gradient norm to `max_norm`, one Adam step on
+    /// `vars`. Returns the gradient norm before clipping.
+    pub(super) fn step(
+        &mut self,
+        vars: &[(&'static str, Var)],
+        loss: &Tensor,
+        lr: f64,
+        max_norm: f64,
+        eps: f64,
+    ) -> CResult<f64> {
+        let grads = loss.backward()?;
+        let mut gs = Vec::with_capacity(vars.len());
+        let mut sq = 0.0f64;
+        for (_, v) in vars {
+            let g = match grads.get(v.as_tensor()) {
+                Some(g) => g.clone(),
+                None => v.as_tensor().zeros_like()?,
+            };
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            gs.push(g);
+        }
+        let norm = sq.sqrt();
+        let scale = if norm > max_norm {
+            max_norm / (norm + 1e-6)
+        } else {
+            1.0
+        };
+        self.step += 1;
+        let (b1, b2) = (0.9f64, 0.999f64);
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        for (i, (_, v)) in vars.iter().enumerate() {
+            let g = (&gs[i] * scale)?;
+            let m = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?;
+            let s = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let step = ((&m / bc1)? / ((&s / bc2)?.sqrt()? + eps)?)?;
+            v.set(&(v.as_tensor() - (step * lr)?)?)?;
+            self.m[i] = m;
+            self.v[i] = s;
+        }
+        Ok(norm)
+    }
+}
+
+/// Observations of a rollout, row `t * n_envs + b`, as the network's host inputs plus the
+/// expert's label per row.
+pub struct Rows {
+    g2: usize,
+    matches: Vec<f32>,
+    mask: Vec<f32>,
+    glob: Vec<f32>,
+    w: Vec<f32>,
+    keep: Vec<f32>,
+    /// The oracle expert's action index per row.
+    pub expert: Vec<u32>,
+}
+
+impl Rows {
+    pub fn new(rows: usize, g2: usize) -> Self {
+        Rows {
+            g2,
+            matches: vec![0.0; rows * MAX_KEYPOINTS * MATCH_FEATURE_DIM],
+            mask: vec![0.0; rows * MAX_KEYPOINTS],
+            glob: vec![0.0; rows * g2],
+            w: vec![0.0; rows],
+            keep: vec![0.0; rows],
+            expert: vec![0; rows],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.w.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.w.is_empty()
+    }
+
+    pub fn set(&mut self, r: usize, o: &Obs) {
+        const MR: usize = MAX_KEYPOINTS * MATCH_FEATURE_DIM;
+        self.matches[r * MR..(r + 1) * MR].copy_from_slice(o.rows.as_flattened());
+        self.mask[r * MAX_KEYPOINTS..(r + 1) * MAX_KEYPOINTS].copy_from_slice(&o.mask);
+        self.glob[r * self.g2..(r + 1) * self.g2].copy_from_slice(&o.globals);
+        self.w[r] = o.w_global;
+        self.keep[r] = if o.done { 0.0 } else { 1.0 };
+        self.expert[r] = o.expert.index() as u32;
+    }
+
+    /// `t_len` consecutive steps of all `batch` environments starting at row `r0`.
+    pub fn seq_input(&self, r0: usize, t_len: usize, batch: usize) -> CResult<SeqInput> {
+        const MR: usize = MAX_KEYPOINTS * MATCH_FEATURE_DIM;
+        let r1 = r0 + t_len * batch;
+        SeqInput::from_host(
+            t_len,
+            batch,
+            self.g2,
+            &self.matches[r0 * MR..r1 * MR],
+            &self.mask[r0 * MAX_KEYPOINTS..r1 * MAX_KEYPOINTS],
+            &self.glob[r0 * self.g2..r1 * self.g2],
+            &self.w[r0..r1],
+            &self.keep[r0..r1],
+        )
+    }
+
+    /// The `t_len`-step sequences of the environments `envs` (of `n_envs`), step-major.
+    pub fn seq_input_of(&self, envs: &[usize], t_len: usize, n_envs: usize) -> CResult<SeqInput> {
+        let pick = |src: &[f32], width: usize| -> Vec<f32> {
+            let mut v = Vec::with_capacity(t_len * envs.len() * width);
+            for t in 0..t_len {
+                for &e in envs {
+                    let r = t * n_envs + e;
+                    v.extend_from_slice(&src[r * width..(r + 1) * width]);
+                }
+            }
+            v
+        };
+        SeqInput::from_host(
+            t_len,
+            envs.len(),
+            self.g2,
+            &pick(&self.matches, MAX_KEYPOINTS * MATCH_FEATURE_DIM),
+            &pick(&self.mask, MAX_KEYPOINTS),
+            &pick(&self.glob, self.g2),
+            &pick(&self.w, 1),
+            &pick(&self.keep, 1),
+        )
+    }
 }
 
 pub struct Trainer {
@@ -170,20 +309,7 @@ impl Trainer {
         let mut net = Net::new(cfg.arch, mix_seed(cfg.seed, 1)).map_err(cerr)?;
         let mut state = TrainState::default();
         let vars = net.vars();
-        let zeros = |v: &Var| Tensor::zeros(v.shape(), DType::F32, &Device::Cpu);
-        let mut adam = Adam {
-            m: vars
-                .iter()
-                .map(|(_, v)| zeros(v))
-                .collect::<CResult<_>>()
-                .map_err(cerr)?,
-            v: vars
-                .iter()
-                .map(|(_, v)| zeros(v))
-                .collect::<CResult<_>>()
-                .map_err(cerr)?,
-            step: 0,
-        };
+        let mut adam = Adam::zeros(&vars).map_err(cerr)?;
         if let Some(dir) = resume_dir {
             let st = dir.join("train_state.json");
             if st.exists() {
@@ -325,13 +451,8 @@ impl Trainer {
         };
         let mut rng = Rng::new(mix_seed(c.seed, 0x5eed_0000 + self.state.update));
         let rows = n * t_len;
-        let mut b_matches = vec![0.0f32; rows * MAX_KEYPOINTS * MATCH_FEATURE_DIM];
-        let mut b_mask = vec![0.0f32; rows * MAX_KEYPOINTS];
-        let mut b_glob = vec![0.0f32; rows * g2];
-        let mut b_w = vec![0.0f32; rows];
-        let mut b_keep = vec![0.0f32; rows];
+        let mut obs_rows = Rows::new(rows, g2);
         let mut b_act = vec![0u32; rows];
-        let mut b_expert = vec![0u32; rows];
         let mut b_logp = vec![0.0f32; rows];
         let mut b_val = vec![0.0f32; rows];
         let mut b_rew = vec![0.0f32; rows];
@@ -341,29 +462,10 @@ impl Trainer {
 
         for t in 0..t_len {
             for (b, o) in self.obs.iter().enumerate() {
-                let r = t * n + b;
-                b_matches[r * MAX_KEYPOINTS * MATCH_FEATURE_DIM
-                    ..(r + 1) * MAX_KEYPOINTS * MATCH_FEATURE_DIM]
-                    .copy_from_slice(o.rows.as_flattened());
-                b_mask[r * MAX_KEYPOINTS..(r + 1) * MAX_KEYPOINTS].copy_from_slice(&o.mask);
-                b_glob[r * g2..(r + 1) * g2].copy_from_slice(&o.globals);
-                b_w[r] = o.w_global;
-                b_keep[r] = if o.done { 0.0 } else { 1.0 };
-                b_expert[r] = o.expert.index() as u32;
+                obs_rows.set(t * n + b, o);
             }
             let r0 = t * n;
-            let x = SeqInput::from_host(
-                1,
-                n,
-                g2,
-                &b_matches[r0 * MAX_KEYPOINTS * MATCH_FEATURE_DIM
-                    ..(r0 + n) * MAX_KEYPOINTS * MATCH_FEATURE_DIM],
-                &b_mask[r0 * MAX_KEYPOINTS..(r0 + n) * MAX_KEYPOINTS],
-                &b_glob[r0 * g2..(r0 + n) * g2],
-                &b_w[r0..r0 + n],
-                &b_keep[r0..r0 + n],
-            )
-            .map_err(cerr)?;
+            let x = obs_rows.seq_input(r0, 1, n).map_err(cerr)?;
             let out = self.net.forward(&x, &self.h).map_err(cerr)?;
             self.h = out.state.detach();
             let logits: Vec<Vec<f32>> = out.logits.to_vec2().map_err(cerr)?;
@@ -375,7 +477,7 @@ impl Trainer {
                 let e: Vec<f32> = l.iter().map(|v| (v - mx).exp()).collect();
                 let z: f32 = e.iter().sum();
                 let a = if bc && rng.f64() < beta {
-                    b_expert[r0 + b] as usize
+                    obs_rows.expert[r0 + b] as usize
                 } else {
                     let u = rng.f64() as f32 * z;
                     let mut acc = 0.0;
@@ -482,17 +584,7 @@ impl Trainer {
                     }
                     v
                 };
-                let x = SeqInput::from_host(
-                    t_len,
-                    bsz,
-                    g2,
-                    &pick(&b_matches, MAX_KEYPOINTS * MATCH_FEATURE_DIM),
-                    &pick(&b_mask, MAX_KEYPOINTS),
-                    &pick(&b_glob, g2),
-                    &pick(&b_w, 1),
-                    &pick(&b_keep, 1),
-                )
-                .map_err(cerr)?;
+                let x = obs_rows.seq_input_of(envs, t_len, n).map_err(cerr)?;
                 let idx = Tensor::new(
                     envs.iter().map(|&e| e as u32).collect::<Vec<_>>(),
                     &Device::Cpu,
@@ -505,7 +597,7 @@ impl Trainer {
                         &h0,
                         bc,
                         &pick_u(&b_act),
-                        &pick_u(&b_expert),
+                        &pick_u(&obs_rows.expert),
                         &pick(&b_logp, 1),
                         &pick(&b_val, 1),
                         &pick(&adv, 1),
@@ -616,38 +708,36 @@ impl Trainer {
 
     /// Backprop, global-norm clip, Adam step. Returns the gradient norm before clipping.
     fn apply(&mut self, loss: &Tensor, lr: f64) -> CResult<f64> {
-        let grads = loss.backward()?;
-        let mut gs = Vec::with_capacity(self.vars.len());
-        let mut sq = 0.0f64;
-        for (_, v) in &self.vars {
-            let g = match grads.get(v.as_tensor()) {
-                Some(g) => g.clone(),
-                None => v.as_tensor().zeros_like()?,
-            };
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-            gs.push(g);
-        }
-        let norm = sq.sqrt();
-        let scale = if norm > self.cfg.max_grad_norm as f64 {
-            self.cfg.max_grad_norm as f64 / (norm + 1e-6)
-        } else {
-            1.0
-        };
-        self.adam.step += 1;
-        let (b1, b2, eps) = (0.9f64, 0.999f64, self.cfg.adam_eps);
-        let bc1 = 1.0 - b1.powi(self.adam.step as i32);
-        let bc2 = 1.0 - b2.powi(self.adam.step as i32);
-        for (i, (_, v)) in self.vars.iter().enumerate() {
-            let g = (&gs[i] * scale)?;
-            let m = ((&self.adam.m[i] * b1)? + (&g * (1.0 - b1))?)?;
-            let s = ((&self.adam.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let step = ((&m / bc1)? / ((&s / bc2)?.sqrt()? + eps)?)?;
-            v.set(&(v.as_tensor() - (step * lr)?)?)?;
-            self.adam.m[i] = m;
-            self.adam.v[i] = s;
-        }
+        let norm = self.adam.step(
+            &self.vars,
+            loss,
+            lr,
+            self.cfg.max_grad_norm as f64,
+            self.cfg.adam_eps,
+        )?;
         self.state.adam_step = self.adam.step;
         Ok(norm)
+    }
+
+    /// Runs `chunks` rollouts of `rollout` steps in every environment with the oracle
+    /// expert driving (no network involved) and returns the observations with the expert's
+    /// labels, for [`super::probe`]. Continues the environments' episodes.
+    pub fn collect_expert(&mut self, chunks: usize) -> Result<Vec<Rows>, String> {
+        let (t_len, n) = (self.cfg.rollout, self.cfg.n_envs());
+        let g2 = 2 * self.cfg.arch.global_dim;
+        let mut out = Vec::with_capacity(chunks);
+        for _ in 0..chunks {
+            let mut rows = Rows::new(t_len * n, g2);
+            for t in 0..t_len {
+                for (b, o) in self.obs.iter().enumerate() {
+                    rows.set(t * n + b, o);
+                }
+                let actions: Vec<Action> = self.obs.iter().map(|o| o.expert).collect();
+                self.obs = self.exchange(Some(&actions))?;
+            }
+            out.push(rows);
+        }
+        Ok(out)
     }
 
     /// Writes `policy.safetensors`, `adam.safetensors`, `train_state.json` and
