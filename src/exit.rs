@@ -18,6 +18,10 @@ pub enum ExitKind {
     FaultStop = 4,
     /// 5: `--backend replay`: the replay diverged from the recording.
     Diverged = 5,
+    /// 101: a panic (a bug). Not returned by `try_main`: Rust's runtime exits with 101 after
+    /// unwinding, and while unwinding the drive base's drop guard sends zero velocity and
+    /// IDLE to both axes (the release profile keeps `panic = "unwind"` for this).
+    Panic = 101,
     /// 130: interrupted by Ctrl-C (SIGINT) or SIGTERM. The base was stopped first.
     Interrupted = 130,
 }
@@ -80,4 +84,5 @@ Exit codes:
   3    hardware error: camera, CAN interface or drive missing or failing (base stopped)
   4    fault stop: model/policy error or deadline overrun with overrun_policy = \"stop\" (base stopped)
   5    replay diverged from the recording (--backend replay)
+  101  panic (a bug): the drive's drop guard sent stop and IDLE to both axes while unwinding
   130  interrupted by Ctrl-C / SIGTERM (base stopped first)";

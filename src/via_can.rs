@@ -1,11 +1,260 @@
 //! `--backend sim --via-can`: the simulator's wheels behind simulated ODrive nodes on the
 //! in-process CAN bus, so the real protocol code (`drivers::odrive::OdriveBase`) drives the
 //! simulated robot. The loop talks to [`ViaCanBase`] exactly as it talks to a robot's base.
+//!
+//! Also the simulator's fault injection (`--sim-fault KIND@STEP`, [`SimFault`]): faults are
+//! raised at the simulated hardware edge — the camera ([`FaultCamera`]), the model
+//! ([`FaultExtractor`]), the simulated ODrive nodes and the operator ([`ViaCanBase`]) — never
+//! inside the control loop, so the loop's own fault handling is what gets tested. Each
+//! injection is announced once on stderr with the time it happened on the loop clock (which
+//! is also the bus clock's time base):
+//!
+//! ```text
+//! kprl-run: sim-fault camera-timeout@3: injected at t=1.234567 s (capture 3 returns a timeout)
+//! ```
 
+use core::fmt;
+use core::time::Duration;
 use drivers::odrive::{OdriveConfig, SimCanDrive};
-use runtime::hal::{DriveBase, HalError};
-use runtime::msg::{Action, BaseStatus, Instant, MotionReport};
+use runtime::features::Features;
+use runtime::hal::{Camera, Clock, DriveBase, HalError};
+use runtime::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
+use runtime::perception::{Extractor, PerceptionError};
 use sim_backend::SimBackend;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::Arc;
+
+/// What `--sim-fault` injects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SimFaultKind {
+    /// The camera's capture of step K times out (as a stalled or unplugged camera).
+    CameraTimeout,
+    /// The extractor fails on step K's frame (an inference error).
+    ModelError,
+    /// Step K's extraction takes the latency budget L plus 5 ms (a deadline overrun).
+    Overrun,
+    /// The right ODrive raises an axis error mid-motion during step K; the base sees it in
+    /// the next heartbeat (needs `--via-can`).
+    HeartbeatError,
+    /// A panic mid-motion during step K (needs `--via-can`).
+    Panic,
+    /// The process sends itself SIGINT mid-motion during step K, as Ctrl-C (needs
+    /// `--via-can`).
+    Sigint,
+}
+
+impl SimFaultKind {
+    pub const ALL: [SimFaultKind; 6] = [
+        SimFaultKind::CameraTimeout,
+        SimFaultKind::ModelError,
+        SimFaultKind::Overrun,
+        SimFaultKind::HeartbeatError,
+        SimFaultKind::Panic,
+        SimFaultKind::Sigint,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SimFaultKind::CameraTimeout => "camera-timeout",
+            SimFaultKind::ModelError => "model-error",
+            SimFaultKind::Overrun => "overrun",
+            SimFaultKind::HeartbeatError => "heartbeat-error",
+            SimFaultKind::Panic => "panic",
+            SimFaultKind::Sigint => "sigint",
+        }
+    }
+
+    /// Raised in the simulated drive (mid-motion), so only with `--via-can`.
+    pub fn needs_via_can(self) -> bool {
+        matches!(
+            self,
+            SimFaultKind::HeartbeatError | SimFaultKind::Panic | SimFaultKind::Sigint
+        )
+    }
+}
+
+/// `--sim-fault KIND@STEP`: one fault, injected once, at the run's control step `step`
+/// (1-based, counted over the whole run by camera captures).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SimFault {
+    pub kind: SimFaultKind,
+    pub step: u32,
+}
+
+impl fmt::Display for SimFault {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}@{}", self.kind.name(), self.step)
+    }
+}
+
+impl std::str::FromStr for SimFault {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let kinds = || {
+            SimFaultKind::ALL
+                .iter()
+                .map(|k| k.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let (kind, step) = s
+            .split_once('@')
+            .ok_or_else(|| format!("{s:?}: expected KIND@STEP, e.g. camera-timeout@3"))?;
+        let kind = SimFaultKind::ALL
+            .into_iter()
+            .find(|k| k.name() == kind)
+            .ok_or_else(|| format!("unknown fault kind {kind:?}; one of: {}", kinds()))?;
+        let step: u32 = step
+            .parse()
+            .map_err(|_| format!("{s:?}: STEP must be a whole number >= 1"))?;
+        if step == 0 {
+            return Err(format!("{s:?}: steps count from 1"));
+        }
+        Ok(SimFault { kind, step })
+    }
+}
+
+/// Shared by the fault wrappers of one run: counts control steps and fires the fault once.
+#[derive(Clone)]
+pub struct FaultPlan {
+    fault: Option<SimFault>,
+    clock: Arc<dyn Clock + Send + Sync>,
+    captures: Arc<AtomicU32>,
+    fired: Arc<AtomicBool>,
+    /// The Ctrl-C flag: a `sigint` injection waits until the handler has set it.
+    stop_flag: Arc<AtomicBool>,
+    /// The extra time an `overrun` adds to the extraction (L + 5 ms).
+    stall: Duration,
+}
+
+impl FaultPlan {
+    /// `clock` is the loop's clock (injection times are read from it); `latency` is L.
+    pub fn new(
+        fault: Option<SimFault>,
+        clock: impl Clock + Send + Sync + 'static,
+        stop_flag: Arc<AtomicBool>,
+        latency: Duration,
+    ) -> Self {
+        FaultPlan {
+            fault,
+            clock: Arc::new(clock),
+            captures: Arc::default(),
+            fired: Arc::default(),
+            stop_flag,
+            stall: latency + Duration::from_millis(5),
+        }
+    }
+
+    /// The fault to inject.
+    pub fn fault(&self) -> Option<SimFault> {
+        self.fault
+    }
+
+    /// Whether a fault of `kind` is due now (its step reached, not fired yet).
+    fn due(&self, kind: SimFaultKind) -> bool {
+        match self.fault {
+            Some(f) if f.kind == kind => {
+                !self.fired.load(Ordering::SeqCst) && self.captures.load(Ordering::SeqCst) >= f.step
+            }
+            _ => false,
+        }
+    }
+
+    fn fire(&self, t: Instant, what: &str) {
+        self.fired.store(true, Ordering::SeqCst);
+        let f = self.fault.expect("fire only when due");
+        let ns = t.as_nanos();
+        eprintln!(
+            "kprl-run: sim-fault {f}: injected at t={}.{:06} s ({what})",
+            ns / 1_000_000_000,
+            (ns % 1_000_000_000) / 1_000
+        );
+    }
+}
+
+/// The simulator's camera with `camera-timeout` injection; counts the run's steps.
+pub struct FaultCamera<C> {
+    pub inner: C,
+    plan: FaultPlan,
+}
+
+impl<C> FaultCamera<C> {
+    pub fn new(inner: C, plan: FaultPlan) -> Self {
+        FaultCamera { inner, plan }
+    }
+}
+
+impl<C: Camera> Camera for FaultCamera<C> {
+    fn resolution(&self) -> (u32, u32) {
+        self.inner.resolution()
+    }
+    fn capture(&mut self, out: &mut Frame) -> Result<(), HalError> {
+        self.plan.captures.fetch_add(1, Ordering::SeqCst);
+        if self.plan.due(SimFaultKind::CameraTimeout) {
+            self.plan.fire(
+                self.plan.clock.now(),
+                "this capture returns a camera timeout",
+            );
+            return Err(HalError::Timeout {
+                what: "camera frame (sim-fault camera-timeout)",
+            });
+        }
+        self.inner.capture(out)
+    }
+}
+
+/// The configured extractor with `model-error` and `overrun` injection (on the first
+/// extraction after the fault's step was captured: that step's observation, never a goal).
+pub struct FaultExtractor<E> {
+    pub inner: E,
+    plan: FaultPlan,
+}
+
+impl<E> FaultExtractor<E> {
+    pub fn new(inner: E, plan: FaultPlan) -> Self {
+        FaultExtractor { inner, plan }
+    }
+}
+
+impl<E: Extractor> Extractor for FaultExtractor<E> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn input_size(&self) -> (u32, u32) {
+        self.inner.input_size()
+    }
+    fn desc_dim(&self) -> usize {
+        self.inner.desc_dim()
+    }
+    fn global_dim(&self) -> usize {
+        self.inner.global_dim()
+    }
+    fn extract(&mut self, frame: &Frame, out: &mut Features) -> Result<(), PerceptionError> {
+        if self.plan.due(SimFaultKind::ModelError) {
+            self.plan
+                .fire(self.plan.clock.now(), "this extraction returns an error");
+            return Err(PerceptionError::Inference(
+                "sim-fault model-error: injected inference failure",
+            ));
+        }
+        if self.plan.due(SimFaultKind::Overrun) {
+            let r = self.inner.extract(frame, out);
+            // The extraction "takes" L + 5 ms on whichever clock the loop runs (a real sleep
+            // on the monotonic clock, a jump on the simulated and fast-forward ones).
+            let c = &self.plan.clock;
+            c.sleep_until(c.now() + self.plan.stall, Duration::ZERO);
+            self.plan.fire(
+                c.now(),
+                "the stalled extraction ends here; the deadline t0 + L has passed",
+            );
+            return r;
+        }
+        self.inner.extract(frame, out)
+    }
+}
+
+/// Motion polls after `execute` at which mid-motion faults are raised.
+const FAULT_POLL: u32 = 3;
 
 /// A drive base whose motions go over CAN to simulated ODrives; the body motion their
 /// wheels produce moves the simulated robot (with the simulator's actuation noise on top).
@@ -13,13 +262,17 @@ pub struct ViaCanBase {
     sim: SimBackend,
     pub drive: SimCanDrive,
     action: Option<Action>,
+    /// The loop's clock, when the bus should follow it on `stop` (see [`Self::follow`]).
+    follow: Option<Arc<dyn Clock + Send + Sync>>,
+    faults: Option<FaultPlan>,
+    polls: u32,
 }
 
 impl ViaCanBase {
     /// Builds the bus and the two simulated nodes and runs the drive start-up sequence
     /// (Clear_Errors, closed loop, velocity mode) over the bus at `now`.
     pub fn start(sim: SimBackend, cfg: OdriveConfig, now: Instant) -> anyhow::Result<Self> {
-        let mut drive = SimCanDrive::new(cfg)?;
+        let mut drive = SimCanDrive::new_at(cfg, now)?;
         drive
             .start_and_wait(now)
             .map_err(|e| anyhow::anyhow!("simulated ODrive start-up over CAN failed: {e}"))?;
@@ -27,13 +280,76 @@ impl ViaCanBase {
             sim,
             drive,
             action: None,
+            follow: None,
+            faults: None,
+            polls: 0,
         })
+    }
+
+    /// Makes `stop` first bring the bus and the nodes to `clock`'s now, so a stop sent after
+    /// work between polls (perception, a stalled camera) is timestamped when it was sent,
+    /// not at the last poll. Without it the bus clock moves only in `poll_motion`.
+    pub fn follow(&mut self, clock: impl Clock + Send + Sync + 'static) {
+        self.follow = Some(Arc::new(clock));
+    }
+
+    /// Raises `heartbeat-error`, `panic` and `sigint` faults of `plan` mid-motion.
+    pub fn inject(&mut self, plan: FaultPlan) {
+        self.faults = Some(plan);
     }
 
     /// Points the base at another simulator (a new scene) without restarting the drives.
     pub fn set_sim(&mut self, sim: SimBackend) {
         self.sim = sim;
     }
+
+    /// After a poll that left the motion running: the mid-motion faults.
+    fn inject_mid_motion(&mut self) {
+        let Some(plan) = self.faults.clone() else {
+            return;
+        };
+        if self.polls != FAULT_POLL {
+            return;
+        }
+        let t = self.drive.now();
+        if plan.due(SimFaultKind::HeartbeatError) {
+            let bits = 0x0000_0020;
+            self.drive.pair.right.inject_error(bits);
+            plan.fire(
+                t,
+                "the right ODrive raises axis error 0x00000020 mid-motion; it shows in its next heartbeat",
+            );
+        } else if plan.due(SimFaultKind::Panic) {
+            plan.fire(t, "panicking mid-motion");
+            panic!("sim-fault panic: injected panic mid-motion");
+        } else if plan.due(SimFaultKind::Sigint) {
+            send_sigint();
+            // Until the handler thread has set the flag the loop cannot see the signal; wait
+            // for it (bounded) so the injection time is when the loop could first react.
+            let wall = std::time::Instant::now();
+            while !plan.stop_flag.load(Ordering::SeqCst) && wall.elapsed() < Duration::from_secs(5)
+            {
+                std::thread::sleep(Duration::from_micros(100));
+            }
+            plan.fire(
+                plan.clock.now(),
+                "SIGINT sent to this process mid-motion; the Ctrl-C handler has set the stop flag",
+            );
+        }
+    }
+}
+
+#[cfg(target_os = "linux")]
+fn send_sigint() {
+    // SAFETY: kill(2) on our own pid with a valid signal number has no memory effects.
+    unsafe {
+        libc::kill(libc::getpid(), libc::SIGINT);
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn send_sigint() {
+    eprintln!("kprl-run: sim-fault sigint: signals are not available on this OS");
 }
 
 impl DriveBase for ViaCanBase {
@@ -41,12 +357,17 @@ impl DriveBase for ViaCanBase {
         self.drive.take_body_motion();
         self.drive.execute(action)?;
         self.action = Some(action);
+        self.polls = 0;
         Ok(())
     }
 
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
+        self.polls += 1;
         match self.drive.poll_motion(now)? {
-            None => Ok(None),
+            None => {
+                self.inject_mid_motion();
+                Ok(None)
+            }
             Some(_wheels) => {
                 let moved = self.drive.take_body_motion();
                 let action = self
@@ -64,6 +385,10 @@ impl DriveBase for ViaCanBase {
 
     fn stop(&mut self) -> Result<(), HalError> {
         self.action = None;
+        if let Some(c) = &self.follow {
+            let now = c.now();
+            self.drive.advance_to(now);
+        }
         self.drive.stop()
     }
 
@@ -73,5 +398,30 @@ impl DriveBase for ViaCanBase {
 
     fn motion_timeout(&self) -> core::time::Duration {
         self.drive.motion_timeout()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sim_fault_parses_and_names_what_is_wrong() {
+        for k in SimFaultKind::ALL {
+            let f: SimFault = format!("{}@7", k.name()).parse().unwrap();
+            assert_eq!(f, SimFault { kind: k, step: 7 });
+            assert_eq!(f.to_string(), format!("{}@7", k.name()));
+        }
+        let e = "camera-timeout".parse::<SimFault>().unwrap_err();
+        assert!(e.contains("KIND@STEP"), "{e}");
+        let e = "gremlins@3".parse::<SimFault>().unwrap_err();
+        assert!(
+            e.contains("gremlins") && e.contains("heartbeat-error"),
+            "{e}"
+        );
+        let e = "panic@0".parse::<SimFault>().unwrap_err();
+        assert!(e.contains("from 1"), "{e}");
+        let e = "panic@x".parse::<SimFault>().unwrap_err();
+        assert!(e.contains("whole number"), "{e}");
     }
 }

@@ -358,6 +358,39 @@ pub(crate) fn apply_error_report(state: &mut BusState, stats: &mut BusStats, r: 
     }
 }
 
+// ---- candump log format (can-utils `candump -l`), for the in-process bus's `--can-log`.
+
+/// Writes `f` as one candump log line: `(seconds.micros) IFACE ID#HEXDATA`, with the frame's
+/// timestamp, a 3-digit upper-case hex id and upper-case data bytes; a remote frame is
+/// `ID#R` followed by its DLC digit when that is non-zero (as can-utils' `sprint_canframe`).
+/// This is the format `canplayer`, `log2asc` and python-can's `CanutilsLogReader` read.
+pub fn write_candump_line(
+    w: &mut dyn std::io::Write,
+    iface: &str,
+    f: &CanFrame,
+) -> std::io::Result<()> {
+    let ns = f.timestamp().as_nanos();
+    write!(
+        w,
+        "({}.{:06}) {} {:03X}#",
+        ns / 1_000_000_000,
+        (ns % 1_000_000_000) / 1_000,
+        iface,
+        f.id()
+    )?;
+    if f.is_remote() {
+        w.write_all(b"R")?;
+        if f.dlc() > 0 {
+            write!(w, "{}", f.dlc())?;
+        }
+    } else {
+        for b in f.data() {
+            write!(w, "{b:02X}")?;
+        }
+    }
+    w.write_all(b"\n")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -413,6 +446,24 @@ mod tests {
         assert_eq!(
             (s, st.restart_count, st.error_frames),
             (BusState::ErrorActive, 1, 3)
+        );
+    }
+    #[test]
+    fn candump_lines_match_can_utils() {
+        let mut out = Vec::new();
+        let f = CanFrame::new(0x02D, &[0x00, 0x00, 0x20, 0xc0, 0x00, 0x00, 0x80, 0x3e])
+            .unwrap()
+            .with_timestamp(Instant(1_234_567_890_123));
+        write_candump_line(&mut out, "can0", &f).unwrap();
+        let r = CanFrame::remote(0x029, 8)
+            .unwrap()
+            .with_timestamp(Instant(999));
+        write_candump_line(&mut out, "can0", &r).unwrap();
+        let e = CanFrame::new(0x7FF, &[]).unwrap();
+        write_candump_line(&mut out, "vcan1", &e).unwrap();
+        assert_eq!(
+            String::from_utf8(out).unwrap(),
+            "(1234.567890) can0 02D#000020C00000803E\n(0.000000) can0 029#R8\n(0.000000) vcan1 7FF#\n"
         );
     }
 }

@@ -13,7 +13,17 @@
 //!   neither sends nor receives, and frames already in its transmit queue stay there and go
 //!   out after the restart unless discarded, as with a real controller;
 //! - every other attached port sees a sent frame (no echo to the sender, like SocketCAN's
-//!   default of `recv_own_msgs = 0`).
+//!   default of `recv_own_msgs = 0`);
+//! - closing a port (dropping it) does not recall what it already queued: frames accepted by
+//!   `try_send` still go out on the wire, as a kernel CAN queue keeps transmitting after the
+//!   socket is closed. When the last handle to the bus goes away (end of the process, or
+//!   unwinding from a panic) the wire runs on until every queued frame is out, so the drive
+//!   base's drop-guard stop is on the wire and in the log, timestamped when it would have
+//!   completed.
+//!
+//! [`InProcBus::log_to`] writes every frame that completes on the wire in candump log format
+//! (`(seconds.micros) IFACE ID#DATA`, the bus's timestamps), for `kprl-run --can-log`. The log
+//! is buffered and flushed when the last bus handle is dropped (also while unwinding).
 //!
 //! Time comes from the [`Clock`] given to [`InProcBus::new`] — normally a
 //! `runtime::clock::SimClock` that the test advances, which makes every run deterministic.
@@ -23,6 +33,7 @@ use core::time::Duration;
 use runtime::hal::Clock;
 use runtime::msg::Instant;
 use std::collections::VecDeque;
+use std::io::Write;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 /// Settings of an [`InProcBus`].
@@ -73,6 +84,31 @@ struct Inner {
     in_flight: Option<InFlight>,
     /// Every frame that completed on the wire, if recording was turned on (tests read it).
     log: Option<Vec<(PortId, CanFrame)>>,
+    /// candump log sink ([`InProcBus::log_to`]).
+    sink: Option<LogSink>,
+}
+
+struct LogSink {
+    iface: &'static str,
+    out: Box<dyn Write + Send>,
+    /// The first write error (later frames are not written).
+    failed: Option<std::io::ErrorKind>,
+}
+
+impl LogSink {
+    fn write(&mut self, f: &CanFrame) {
+        if self.failed.is_none() {
+            if let Err(e) = crate::can::write_candump_line(&mut self.out, self.iface, f) {
+                self.failed = Some(e.kind());
+            }
+        }
+    }
+    fn flush(&mut self) -> Result<(), std::io::ErrorKind> {
+        if let Some(k) = self.failed {
+            return Err(k);
+        }
+        self.out.flush().map_err(|e| e.kind())
+    }
 }
 
 struct Shared {
@@ -103,6 +139,7 @@ impl InProcBus {
                     wire_free_at: Instant::ZERO,
                     in_flight: None,
                     log: None,
+                    sink: None,
                 }),
                 delivered: Condvar::new(),
                 clock: Box::new(clock),
@@ -154,6 +191,27 @@ impl InProcBus {
         let mut g = self.lock();
         if g.log.is_none() {
             g.log = Some(Vec::new());
+        }
+    }
+
+    /// Writes every frame that completes on the wire from now on to `out`, one candump log line
+    /// each (see [`crate::can::write_candump_line`]), naming the interface `iface`. Give a
+    /// buffered writer: lines are written from the sending or receiving thread as frames
+    /// complete. Flushed by [`InProcBus::flush_log`] and when the last bus handle is dropped,
+    /// after the wire has run until every queued frame is out.
+    pub fn log_to(&self, iface: &'static str, out: Box<dyn Write + Send>) {
+        self.lock().sink = Some(LogSink {
+            iface,
+            out,
+            failed: None,
+        });
+    }
+
+    /// Flushes the candump log. Reports the first write or flush error, if any.
+    pub fn flush_log(&self) -> Result<(), std::io::ErrorKind> {
+        match self.lock().sink.as_mut() {
+            Some(s) => s.flush(),
+            None => Ok(()),
         }
     }
 
@@ -225,10 +283,11 @@ fn pump(g: &mut Inner, now: Instant) -> bool {
     loop {
         if g.in_flight.is_none() {
             // Arbitration: among frames waiting when the wire frees up, the lowest id wins.
+            // A detached (closed) port's queued frames still go out, as from a kernel queue.
             let earliest = g
                 .ports
                 .iter()
-                .filter(|p| p.attached && p.state != BusState::BusOff)
+                .filter(|p| p.state != BusState::BusOff)
                 .filter_map(|p| p.tx.front().map(|(t, _)| *t))
                 .min();
             let Some(earliest) = earliest else { break };
@@ -240,7 +299,7 @@ fn pump(g: &mut Inner, now: Instant) -> bool {
                 .ports
                 .iter()
                 .enumerate()
-                .filter(|(_, p)| p.attached && p.state != BusState::BusOff)
+                .filter(|(_, p)| p.state != BusState::BusOff)
                 .filter_map(|(i, p)| {
                     p.tx.front()
                         .filter(|(t, _)| *t <= start)
@@ -279,12 +338,32 @@ fn pump(g: &mut Inner, now: Instant) -> bool {
         if let Some(log) = g.log.as_mut() {
             log.push((PortId(port), frame));
         }
+        if let Some(sink) = g.sink.as_mut() {
+            sink.write(&frame);
+        }
         delivered = true;
     }
     delivered
 }
 
-/// One node's connection to an [`InProcBus`]. Detaches on drop.
+impl Drop for Shared {
+    /// The last handle is gone: run the wire until every queued frame (including those of
+    /// closed ports, e.g. a drop guard's stop) is out, then flush the log. Never panics: this
+    /// also runs while unwinding.
+    fn drop(&mut self) {
+        let g = self
+            .inner
+            .get_mut()
+            .unwrap_or_else(|poison| poison.into_inner());
+        pump(g, Instant(u64::MAX));
+        if let Some(s) = g.sink.as_mut() {
+            let _ = s.flush();
+        }
+    }
+}
+
+/// One node's connection to an [`InProcBus`]. Detaches on drop; what it already queued still
+/// goes out.
 pub struct InProcPort {
     bus: InProcBus,
     idx: usize,
@@ -307,7 +386,6 @@ impl Drop for InProcPort {
         let mut g = self.bus.lock();
         let p = &mut g.ports[self.idx];
         p.attached = false;
-        p.tx.clear();
         p.rx.clear();
     }
 }
@@ -502,6 +580,51 @@ mod tests {
         );
         let s = a.stats();
         assert_eq!((s.bus_off_count, s.restart_count), (1, 1));
+    }
+
+    #[test]
+    fn closed_port_still_sends_what_it_queued_and_the_log_is_flushed_at_the_end() {
+        #[derive(Clone, Default)]
+        struct Buf(Arc<Mutex<Vec<u8>>>);
+        impl Write for Buf {
+            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+                self.0.lock().unwrap().extend_from_slice(b);
+                Ok(b.len())
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let (clock, bus) = bus(InProcConfig::default());
+        let out = Buf::default();
+        bus.log_to("can0", Box::new(std::io::BufWriter::new(out.clone())));
+        let mut a = bus.attach("a");
+        let mut m = bus.attach("monitor");
+        clock.advance(Duration::from_millis(1));
+        a.try_send(&CanFrame::new(0x0D, &[1, 2]).unwrap()).unwrap();
+        a.try_send(&CanFrame::new(0x2D, &[3]).unwrap()).unwrap();
+        drop(a);
+        // The first frame took the idle wire at 1 ms; both complete while the clock runs.
+        clock.advance(Duration::from_millis(1));
+        let got: Vec<u16> = std::iter::from_fn(|| m.recv_timeout(Duration::ZERO).unwrap())
+            .map(|f| f.id())
+            .collect();
+        assert_eq!(
+            got,
+            vec![0x0D, 0x2D],
+            "a closed port's queue is not recalled"
+        );
+        // Queued, then everything is dropped before the clock moves: still on the wire.
+        let mut b = bus.attach("b");
+        b.try_send(&CanFrame::new(0x01, &[]).unwrap()).unwrap();
+        assert!(out.0.lock().unwrap().is_empty(), "buffered until flushed");
+        drop((b, m, bus));
+        let text = String::from_utf8(out.0.lock().unwrap().clone()).unwrap();
+        // 0x0D: 63 bits = 126 us from 1 ms; 0x2D: 55 bits = 110 us; 0x01 at 2 ms: 47 bits.
+        assert_eq!(
+            text,
+            "(0.001126) can0 00D#0102\n(0.001236) can0 02D#03\n(0.002094) can0 001#\n"
+        );
     }
 
     #[test]

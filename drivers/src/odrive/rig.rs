@@ -38,11 +38,15 @@ use runtime::hal::{DriveBase, HalError};
 use runtime::msg::{Action, BaseStatus, Instant, MotionReport};
 
 /// Drive base + bus + simulated nodes, stepped together. See the module docs.
+///
+/// Field order is drop order: the base goes first, so its drop guard (zero velocity, IDLE;
+/// it also runs while unwinding from a panic) is queued while the nodes are still attached,
+/// and the bus delivers it after the ports close (see [`crate::inproc`]).
 pub struct SimCanDrive {
-    clock: SimClock,
-    bus: InProcBus,
-    pub pair: SimDrivePair<InProcPort>,
     pub base: OdriveBase<InProcPort>,
+    pub pair: SimDrivePair<InProcPort>,
+    bus: InProcBus,
+    clock: SimClock,
     substep: Duration,
     moved: BodyMotion,
 }
@@ -53,6 +57,12 @@ impl SimCanDrive {
         Self::with(cfg, InProcConfig::default(), SimNodeConfig::new)
     }
 
+    /// [`SimCanDrive::new`] with the bus clock (and the nodes) starting at `t0` rather than 0,
+    /// so a rig made mid-run does not put frames on the wire at earlier times.
+    pub fn new_at(cfg: OdriveConfig, t0: Instant) -> Result<Self, ConfigError> {
+        Self::with_start(cfg, InProcConfig::default(), SimNodeConfig::new, t0)
+    }
+
     /// Full control: `node_cfg` is called with each node id to make that node's settings
     /// (its protocol version is forced to the base's).
     pub fn with(
@@ -60,8 +70,19 @@ impl SimCanDrive {
         bus_cfg: InProcConfig,
         node_cfg: impl Fn(NodeId) -> SimNodeConfig,
     ) -> Result<Self, ConfigError> {
+        Self::with_start(cfg, bus_cfg, node_cfg, Instant::ZERO)
+    }
+
+    /// [`SimCanDrive::with`], starting the bus clock at `t0`.
+    pub fn with_start(
+        cfg: OdriveConfig,
+        bus_cfg: InProcConfig,
+        node_cfg: impl Fn(NodeId) -> SimNodeConfig,
+        t0: Instant,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let clock = SimClock::new();
+        clock.set(t0);
         let bus = InProcBus::new(bus_cfg, clock.clone());
         let mk = |n: u8| {
             let mut c = node_cfg(NodeId::new(n).expect("validated"));
@@ -71,10 +92,10 @@ impl SimCanDrive {
         let pair = SimDrivePair::on_bus(&bus, mk(cfg.left_node), mk(cfg.right_node), cfg.geometry);
         let base = OdriveBase::new(bus.attach("host"), cfg)?;
         Ok(SimCanDrive {
-            clock,
-            bus,
-            pair,
             base,
+            pair,
+            bus,
+            clock,
             substep: Duration::from_millis(1),
             moved: BodyMotion::default(),
         })

@@ -1,4 +1,8 @@
 //! `--backend sim`: the simulated robot driven through the same control loop as a real one.
+//!
+//! Fault injection (`--sim-fault`) wraps the simulator's camera, the extractor and (with
+//! `--via-can`) the simulated drive (`kprl::via_can`); the loop itself is the production
+//! loop. `--can-log` writes the in-process bus in candump log format.
 
 use crate::{faulted, summary_for, Args};
 use anyhow::Context as _;
@@ -8,7 +12,7 @@ use kprl::record::{RecordingSummary, RunDescription};
 use kprl::robot_io::odrive_config;
 use kprl::summary::{EpisodeResult, RunSummary};
 use kprl::trace::TracedArrival;
-use kprl::via_can::ViaCanBase;
+use kprl::via_can::{FaultCamera, FaultExtractor, FaultPlan, ViaCanBase};
 use kprl::wiring;
 use recorder::{CanRecord, EpisodeStart, Pose2, Recorder};
 use runtime::clock::{FastForwardClock, MonotonicClock, SimClock};
@@ -21,8 +25,9 @@ use runtime::msg::Frame;
 use sim_backend::episode::sample_episodes_in_scene;
 use sim_backend::scene::DEFAULT_SCENE_SEED;
 use sim_backend::{Episode, EpisodeSet, Scene, SimBackend, SimConfig};
+use std::io::Write;
 use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 /// Arrival judged by the simulator's ground truth (evaluation only: a robot has no oracle).
 struct SimOracle<'a>(&'a SimBackend);
@@ -85,18 +90,52 @@ pub fn run(
     }
 }
 
+/// `--can-log`: one buffered file shared by the run's buses (a new scene makes a new bus).
+/// Each bus flushes it when its last handle drops, which also happens while unwinding.
+#[derive(Clone)]
+struct CanLog(Arc<Mutex<std::io::BufWriter<std::fs::File>>>);
+
+impl CanLog {
+    fn create(path: &std::path::Path) -> anyhow::Result<Self> {
+        let f = std::fs::File::create(path)
+            .with_context(|| format!("--can-log: creating {}", path.display()))?;
+        Ok(CanLog(Arc::new(Mutex::new(
+            std::io::BufWriter::with_capacity(1 << 16, f),
+        ))))
+    }
+    fn lock(&self) -> std::sync::MutexGuard<'_, std::io::BufWriter<std::fs::File>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+impl Write for CanLog {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.lock().write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.lock().flush()
+    }
+}
+
 /// The drive base for one simulator: direct, or through the CAN stack (then with its bus,
 /// so `--record` can log the raw frames).
-fn make_base<K: Clock>(
+fn make_base<K: Clock + Clone + Send + Sync + 'static>(
     args: &Args,
     cfg: &Config,
     sim: &SimBackend,
     clock: &K,
+    plan: &FaultPlan,
+    can_log: Option<&CanLog>,
 ) -> Result<(Box<dyn DriveBase>, Option<InProcBus>), Failure> {
     if args.via_can {
-        let base = ViaCanBase::start(sim.clone(), odrive_config(cfg), clock.now())
+        let mut base = ViaCanBase::start(sim.clone(), odrive_config(cfg), clock.now())
             .map_err(Failure::hardware)?;
+        base.follow(clock.clone());
+        base.inject(plan.clone());
         let bus = base.drive.bus().clone();
+        if let Some(log) = can_log {
+            bus.log_to("can0", Box::new(log.clone()));
+        }
         Ok((Box::new(base), Some(bus)))
     } else {
         Ok((Box::new(sim.base()), None))
@@ -158,6 +197,29 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
              (choose episodes with --episode-file or --seed)"
         )));
     }
+    if let Some(f) = args.sim_fault {
+        if f.kind.needs_via_can() && !args.via_can {
+            return Err(Failure::config(anyhow::anyhow!(
+                "--sim-fault {f}: this fault is raised in the simulated ODrive drive mid-motion; \
+                 add --via-can"
+            )));
+        }
+    }
+    if args.can_log.is_some() && !args.via_can {
+        return Err(Failure::config(anyhow::anyhow!(
+            "--can-log logs the in-process CAN bus of --via-can; add --via-can"
+        )));
+    }
+    let can_log = match &args.can_log {
+        Some(p) => Some(CanLog::create(p).map_err(Failure::config)?),
+        None => None,
+    };
+    let plan = FaultPlan::new(
+        args.sim_fault,
+        clock.clone(),
+        stop.clone(),
+        loop_cfg.latency,
+    );
     let extractor = wiring::build_extractor(cfg).map_err(Failure::config)?;
     let policy = wiring::build_policy(cfg, extractor.global_dim()).map_err(Failure::config)?;
     let (ext_name, pol_name) = (extractor.name().to_string(), policy.name().to_string());
@@ -176,12 +238,12 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         sim_cfg.clone(),
         Arc::new(clock.clone()),
     );
-    let (base, mut bus) = make_base(args, cfg, &sim, &clock)?;
+    let (base, mut bus) = make_base(args, cfg, &sim, &clock, &plan, can_log.as_ref())?;
     let mut lp = ControlLoop::new(
-        sim.camera(),
+        FaultCamera::new(sim.camera(), plan.clone()),
         base,
         clock.clone(),
-        extractor,
+        FaultExtractor::new(extractor, plan.clone()),
         policy,
         loop_cfg,
         stop,
@@ -234,8 +296,12 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                 sim_cfg.clone(),
                 Arc::new(clock.clone()),
             );
-            lp.camera = sim.camera();
-            let (base, new_bus) = make_base(args, cfg, &sim, &lp.clock)?;
+            lp.camera = FaultCamera::new(sim.camera(), plan.clone());
+            // The old drive goes first (its drop guard and the rest of its bus reach the log
+            // before the new bus starts).
+            lp.base = Box::new(sim.base());
+            drop(bus.take());
+            let (base, new_bus) = make_base(args, cfg, &sim, &lp.clock, &plan, can_log.as_ref())?;
             lp.base = base;
             bus = new_bus;
             if let (Some(b), Some(_)) = (&bus, &rec) {
