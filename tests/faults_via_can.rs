@@ -15,8 +15,7 @@
 //! detection time is therefore read from the bus clock (`InProcBus::now`) at the moment the
 //! fault is detected; the loop-clock time is printed alongside.
 //!
-//! The panic case (6) cannot be shown on the wire with this rig; see
-//! `panic_mid_motion_runs_the_drop_guard` for what is shown and why.
+//! The panic case (6): `panic_mid_motion_drop_guard_stop_and_idle_reach_the_wire`.
 
 use core::time::Duration;
 use drivers::inproc::{InProcBus, PortId};
@@ -695,21 +694,15 @@ fn stop_request_mid_motion_stops_both_axes_within_one_period_exit_130() {
 
 /// (6) Panic in the loop's caller, mid-motion, caught with `catch_unwind`.
 ///
-/// `OdriveBase`'s `Drop` is a best-effort drop guard: if the base was started it sends zero
-/// velocity to both axes, then Set_Axis_State(IDLE) to both. This test shows that the guard
-/// runs during unwinding and that the in-process port accepted its four frames.
-///
-/// What it CANNOT show with this rig: that those frames reach the wire. The drop guard queues
-/// them at the bus clock's current time; they would complete on the wire only once the bus
-/// clock moves on, but in the same unwind `InProcPort::drop` detaches the host port and clears
-/// its transmit queue (and `SimCanDrive` drops its simulated nodes before its base, so no node
-/// would receive them anyway). The bus clock is private to `SimCanDrive` and cannot be moved
-/// after the drop. So the last frames on the recorded wire to each axis are whatever the
-/// loop sent before the panic — printed below, not asserted as a pass. Showing the claim on
-/// the wire would need a change to the in-process bus (flush, rather than clear, a detached
-/// port's queue, as a kernel CAN queue keeps sending after close), which is out of scope here.
+/// `OdriveBase`'s `Drop` is the drop guard: if the base was started it sends zero velocity to
+/// both axes, then Set_Axis_State(IDLE) to both. The guard runs during unwinding; the host
+/// port is closed in the same unwind, but (as a kernel CAN queue) a closed in-process port
+/// still transmits what it had queued, so the test runs the wire on (`drain_wire`) and checks
+/// that, per axis, the first setpoint that started after the panic is zero, within one
+/// command period, followed by IDLE, and nothing non-zero after it. The process-level run of
+/// the same fault (exit code 101) is in tests/faults_process.rs.
 #[test]
-fn panic_mid_motion_runs_the_drop_guard() {
+fn panic_mid_motion_drop_guard_stop_and_idle_reach_the_wire() {
     let Rig {
         lp,
         goal,
@@ -735,37 +728,65 @@ fn panic_mid_motion_runs_the_drop_guard() {
         .expect("panic was injected mid-motion");
     let after = probe.bus.stats(host);
     assert!(before > stats_before.tx_frames, "the loop sent setpoints");
-    // The drop guard: 2 × Set_Input_Vel(0) + 2 × Set_Axis_State(IDLE), all accepted.
+    // The drop guard: 2 x Set_Input_Vel(0) + 2 x Set_Axis_State(IDLE), all accepted.
     assert_eq!(
         after.tx_frames - before,
         4,
         "drop guard frames handed to the port"
     );
     assert_eq!(after.tx_would_block, stats_before.tx_would_block);
-    assert_eq!(
-        probe.bus.pending_tx(host),
-        0,
-        "detached port: queue cleared"
-    );
+    // The panic happened at the bus clock's now (the poll had just brought it there).
+    let panic_at = probe.bus.now();
+    probe.bus.drain_wire();
+    assert_eq!(probe.bus.pending_tx(host), 0, "everything queued went out");
 
-    // What the wire shows (documentation of the gap, see above).
     let codec = Codec::new(ProtocolVersion::V0_6);
+    let period = OdriveConfig::default().command_period;
     let log = probe.bus.take_log();
+    let host_msgs: Vec<(Instant, u8, Msg)> = log
+        .iter()
+        .filter(|(p, _)| *p == host)
+        .filter_map(|(_, f)| {
+            codec
+                .decode(f)
+                .ok()
+                .map(|(n, m)| (f.timestamp(), n.get(), m))
+        })
+        .collect();
     for node in [0u8, 1] {
-        let last = log
+        let mine: Vec<&(Instant, u8, Msg)> =
+            host_msgs.iter().filter(|(_, n, _)| *n == node).collect();
+        let started_after = |t: Instant| Instant(t.0 - SETPOINT_WIRE_NS) >= panic_at;
+        let last_before = mine
             .iter()
-            .filter(|(p, _)| *p == host)
-            .filter_map(|(_, f)| codec.decode(f).ok().map(|(n, m)| (f.timestamp(), n, m)))
-            .rfind(|(_, n, _)| n.get() == node);
-        let idle_sent = log.iter().any(|(p, f)| {
-            *p == host
-                && matches!(codec.decode(f), Ok((n, Msg::SetAxisState { state }))
-                    if n.get() == node && state == axis_state::IDLE as u32)
-        });
-        eprintln!(
-            "panic: last host frame on the wire to node {node}: {last:?}; IDLE on the wire: {idle_sent} \
-             (drop-guard frames are queued but cleared when the port detaches; not shown on the wire)"
+            .rfind(|(t, _, m)| matches!(m, Msg::SetInputVel { .. }) && !started_after(*t))
+            .expect("setpoints before the panic");
+        assert!(
+            matches!(last_before.2, Msg::SetInputVel { vel_rev_s, .. } if vel_rev_s != 0.0),
+            "node {node}: the panic hit mid-motion: {last_before:?}"
         );
+        let after: Vec<&&(Instant, u8, Msg)> = mine
+            .iter()
+            .filter(|(t, _, m)| matches!(m, Msg::SetInputVel { .. }) && started_after(*t))
+            .collect();
+        let first = after.first().expect("a setpoint after the panic");
+        assert!(
+            after.iter().all(
+                |(_, _, m)| matches!(m, Msg::SetInputVel { vel_rev_s, .. } if *vel_rev_s == 0.0)
+            ),
+            "node {node}: only zero setpoints after the panic: {after:?}"
+        );
+        let dt = first.0.saturating_since(panic_at);
+        assert!(dt <= period, "node {node}: stop {dt:?} after the panic");
+        let last = mine.last().expect("frames");
+        assert_eq!(
+            last.2,
+            Msg::SetAxisState {
+                state: axis_state::IDLE as u32
+            },
+            "node {node}: IDLE last"
+        );
+        eprintln!("panic: node {node}: stop on the wire {dt:?} after the panic, then IDLE");
     }
 }
 
@@ -782,7 +803,7 @@ fn reaction_time_table() {
     eprintln!("\n=== fault → detection-to-stop (bus clock; command period 10 ms) ===");
     print_table(&rows);
     eprintln!(
-        "panic (drop guard)   |  n/a | drop guard runs on unwind and queues stop + IDLE to both axes; \
-         not observable on the in-process wire (port detach clears the queue)"
+        "panic (drop guard): see panic_mid_motion_drop_guard_stop_and_idle_reach_the_wire and \
+         tests/faults_process.rs"
     );
 }

@@ -223,6 +223,16 @@ impl InProcBus {
         g.log.as_mut().map(core::mem::take).unwrap_or_default()
     }
 
+    /// Runs the wire until every queued frame is out (as if the clock ran on with nobody
+    /// sending more), timestamping each when it would complete. What happens at the end of the
+    /// process; also lets a test see frames a closed port left queued.
+    pub fn drain_wire(&self) {
+        let mut g = self.lock();
+        if pump(&mut g, Instant(u64::MAX)) {
+            self.shared.delivered.notify_all();
+        }
+    }
+
     /// Delivers every frame whose end of frame is at or before the bus clock's now.
     pub fn pump(&self) {
         let now = self.now();

@@ -263,6 +263,11 @@ pub struct OdriveBase<B: CanBus> {
     now: Instant,
     fault: Option<HalError>,
     stop_pending: bool,
+    /// The last setpoint pair queued was zero (a finished motion must leave the wheels on 0).
+    last_pair_zero: bool,
+    /// Nothing was queued after the last stop (the drop guard then need not send another,
+    /// which would discard this one from the queue).
+    stop_is_last: bool,
     watchdog: CommandWatchdog,
     counters: BaseCounters,
 }
@@ -287,6 +292,8 @@ impl<B: CanBus> OdriveBase<B> {
             now: Instant::ZERO,
             fault: None,
             stop_pending: false,
+            last_pair_zero: true,
+            stop_is_last: false,
             watchdog: CommandWatchdog::new(cfg.command_timeout),
             counters: BaseCounters::default(),
             cfg,
@@ -403,6 +410,8 @@ impl<B: CanBus> OdriveBase<B> {
         };
         self.send_both(|_| (zero, zero))?;
         self.stop_pending = false;
+        self.last_pair_zero = true;
+        self.stop_is_last = true;
         self.counters.stops_sent += 1;
         Ok(())
     }
@@ -561,6 +570,8 @@ impl<B: CanBus> OdriveBase<B> {
                         torque_ff_nm: 0.0,
                     };
                     self.send_both(|_| (zero, zero))?;
+                    self.last_pair_zero = true;
+                    self.stop_is_last = false;
                 }
                 Ok(())
             }
@@ -601,6 +612,8 @@ impl<B: CanBus> OdriveBase<B> {
                 },
             )
         })?;
+        self.last_pair_zero = vl == 0.0 && vr == 0.0;
+        self.stop_is_last = false;
         self.counters.setpoints_sent += 1;
         Ok(())
     }
@@ -624,6 +637,12 @@ impl<B: CanBus> OdriveBase<B> {
                 self.send_setpoints(0.0, 0.0)?;
             }
             if speeds.0 < self.cfg.settle_speed_mps && speeds.1 < self.cfg.settle_speed_mps {
+                if !self.last_pair_zero {
+                    // Settled between two command periods: the drives still hold the last
+                    // (slow) setpoint, and the loop will not poll us while it perceives.
+                    self.next_send = self.now + self.cfg.command_period;
+                    self.send_setpoints(0.0, 0.0)?;
+                }
                 self.motion = None;
                 self.watchdog.disarm();
                 let dl = l - m.start_m.0;
@@ -721,7 +740,9 @@ impl<B: CanBus> Drop for OdriveBase<B> {
     /// Drop guard (also runs on panic unwinding): zero velocity and IDLE, best effort.
     fn drop(&mut self) {
         if self.phase != Phase::Off {
-            let _ = self.send_stop();
+            if self.stop_pending || !self.stop_is_last {
+                let _ = self.send_stop();
+            }
             let idle = Msg::SetAxisState {
                 state: axis_state::IDLE as u32,
             };

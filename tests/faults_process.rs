@@ -1,0 +1,474 @@
+//! Fault injection at process level: the real `kprl-run --backend sim --via-can` binary, one
+//! run per fault, each injected at the simulated hardware edge with `--sim-fault KIND@3`
+//! (camera timeout, model error, deadline overrun under `--overrun-policy stop`, ODrive
+//! heartbeat error bits, panic, SIGINT), with the in-process bus written to a candump log
+//! (`--can-log`). From outside the process, each test asserts:
+//!
+//! - the documented exit code (3 hardware, 4 fault stop, 101 panic, 130 interrupted);
+//! - on the wire, per axis: every Set_Input_Vel that started after the fault was detected is
+//!   zero (no stale setpoint), the first of them completes within one command period
+//!   (`can.command_rate_hz`, 50 Hz = 20 ms by default) of detection, and the last frame the
+//!   host sent the axis is Set_Axis_State(IDLE) (the drop guard, also on panic);
+//! - mid-motion faults (heartbeat error, panic, SIGINT) hit while both wheels had a non-zero
+//!   setpoint.
+//!
+//! Detection time: the injection time `kprl-run` prints (`sim-fault ...: injected at t=`),
+//! which is when the loop can first see the fault — except for the heartbeat error, which the
+//! base can only see when the drive reports it: there detection is the first heartbeat of the
+//! right axis on the wire with non-zero axis_error (so the reaction includes the base's poll
+//! period). Times are bus timestamps; runs use `--sim-clock` (work takes no simulated time),
+//! so every number here is deterministic and independent of machine load.
+//!
+//! `reaction_time_table` prints the table for the closing note (`--nocapture`).
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// Pinned placeholder models (as in tests/cli.rs): fast, no generated files needed.
+const FAST_MODELS: [&str; 4] = ["--extractor", "builtin:patch", "--policy", "builtin:servo"];
+/// The control step every fault is injected at.
+const STEP: u32 = 3;
+/// Default node ids (`can.left_node_id`, `can.right_node_id`).
+const NODES: [(u16, &str); 2] = [(0, "left"), (1, "right")];
+/// One command period at the default `can.command_rate_hz = 50`.
+const PERIOD_US: u64 = 20_000;
+/// Wire time of an 8-byte data frame at the in-process bus's 500 kbit/s (111 bits).
+const SETPOINT_WIRE_US: u64 = 222;
+
+const CMD_HEARTBEAT: u16 = 0x001;
+const CMD_SET_AXIS_STATE: u16 = 0x007;
+const CMD_SET_INPUT_VEL: u16 = 0x00D;
+
+/// One line of a candump log.
+#[derive(Debug, Clone)]
+struct Wire {
+    /// End of frame, microseconds on the bus clock.
+    t_us: u64,
+    id: u16,
+    data: Vec<u8>,
+}
+
+impl Wire {
+    fn node(&self) -> u16 {
+        self.id >> 5
+    }
+    fn cmd(&self) -> u16 {
+        self.id & 0x1F
+    }
+    fn f32_at(&self, i: usize) -> f32 {
+        f32::from_le_bytes(self.data[i..i + 4].try_into().unwrap())
+    }
+    fn u32_at(&self, i: usize) -> u32 {
+        u32::from_le_bytes(self.data[i..i + 4].try_into().unwrap())
+    }
+}
+
+fn bad_line(line: &str) -> ! {
+    panic!("not a candump log line: {line:?}")
+}
+
+/// Parses `(seconds.micros) IFACE ID#HEX` lines (can-utils `candump -l`), independently of
+/// the writer in drivers.
+fn parse_candump(text: &str) -> Vec<Wire> {
+    text.lines()
+        .map(|line| {
+            let rest = line.strip_prefix('(').unwrap_or_else(|| bad_line(line));
+            let (ts, rest) = rest.split_once(") ").unwrap_or_else(|| bad_line(line));
+            let (s, us) = ts.split_once('.').unwrap_or_else(|| bad_line(line));
+            assert_eq!(us.len(), 6, "{line}");
+            let t_us = s.parse::<u64>().unwrap() * 1_000_000 + us.parse::<u64>().unwrap();
+            let (iface, frame) = rest.split_once(' ').unwrap_or_else(|| bad_line(line));
+            assert_eq!(iface, "can0", "{line}");
+            let (id, data) = frame.split_once('#').unwrap_or_else(|| bad_line(line));
+            assert_eq!(id.len(), 3, "standard 11-bit id: {line}");
+            let id = u16::from_str_radix(id, 16).unwrap();
+            let data = if data.starts_with('R') {
+                Vec::new()
+            } else {
+                assert!(data.len() % 2 == 0 && data.len() <= 16, "{line}");
+                (0..data.len() / 2)
+                    .map(|i| u8::from_str_radix(&data[2 * i..2 * i + 2], 16).unwrap())
+                    .collect()
+            };
+            Wire { t_us, id, data }
+        })
+        .collect()
+}
+
+fn temp_path(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("kprl-faults-process-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn run(kind: &str, extra: &[&str]) -> (Output, Vec<Wire>) {
+    let log = temp_path(&format!("{kind}.candump.log"));
+    let fault = format!("{kind}@{STEP}");
+    let out = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+        .args(FAST_MODELS)
+        .args(["--backend", "sim", "--via-can", "--sim-clock"])
+        .args(["--episodes", "5", "--seed", "0"])
+        .args(["--sim-fault", &fault, "--can-log", log.to_str().unwrap()])
+        .args(extra)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("spawn kprl-run");
+    let text = std::fs::read_to_string(&log)
+        .unwrap_or_else(|e| panic!("{kind}: no candump log at {}: {e}", log.display()));
+    (out, parse_candump(&text))
+}
+
+/// `t=S.UUUUUU` of the `sim-fault KIND@STEP: injected at` line, in microseconds.
+fn injected_at_us(stderr: &str, kind: &str) -> u64 {
+    let tag = format!("sim-fault {kind}@{STEP}: injected at t=");
+    let line = stderr
+        .lines()
+        .find(|l| l.contains(&tag))
+        .unwrap_or_else(|| panic!("{kind}: no injection line in stderr:\n{stderr}"));
+    let t = line.split(&tag).nth(1).unwrap();
+    let t = t.split(' ').next().unwrap();
+    let (s, us) = t.split_once('.').unwrap();
+    s.parse::<u64>().unwrap() * 1_000_000 + us.parse::<u64>().unwrap()
+}
+
+#[derive(Debug, Clone)]
+struct Row {
+    fault: &'static str,
+    exit: i32,
+    injected_us: u64,
+    detected_us: u64,
+    detected_by: &'static str,
+    /// Last setpoint (rev/s) each axis had on the wire before detection.
+    before: [f32; 2],
+    /// Detection → end of the first zero Set_Input_Vel, per axis (left, right).
+    react_us: [u64; 2],
+    /// Detection → end of Set_Axis_State(IDLE), per axis.
+    idle_us: [u64; 2],
+}
+
+/// Runs one fault and checks everything in the module docs; returns the table row.
+fn check(
+    fault: &'static str,
+    kind: &'static str,
+    extra: &[&str],
+    exit: i32,
+    stderr_says: &str,
+) -> Row {
+    let (out, wire) = run(kind, extra);
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(exit), "{fault}: stderr:\n{stderr}");
+    assert!(stderr.contains(stderr_says), "{fault}: stderr:\n{stderr}");
+    if exit != 101 {
+        assert!(!stderr.contains("panicked"), "{fault}: {stderr}");
+    }
+    let injected_us = injected_at_us(&stderr, kind);
+
+    let (detected_us, detected_by) = if kind == "heartbeat-error" {
+        let hb = wire
+            .iter()
+            .find(|w| {
+                w.t_us >= injected_us
+                    && w.node() == 1
+                    && w.cmd() == CMD_HEARTBEAT
+                    && w.data.len() == 8
+                    && w.u32_at(0) != 0
+            })
+            .unwrap_or_else(|| panic!("{fault}: no heartbeat with error bits on the wire"));
+        assert_eq!(hb.u32_at(0), 0x20, "{fault}: the injected bits");
+        (hb.t_us, "right heartbeat with axis_error on the wire")
+    } else {
+        (injected_us, "injection (printed by kprl-run)")
+    };
+
+    let mut before = [0.0f32; 2];
+    let mut react_us = [0u64; 2];
+    let mut idle_us = [0u64; 2];
+    for (i, (node, side)) in NODES.into_iter().enumerate() {
+        let host: Vec<&Wire> = wire
+            .iter()
+            .filter(|w| {
+                w.node() == node && matches!(w.cmd(), CMD_SET_INPUT_VEL | CMD_SET_AXIS_STATE)
+            })
+            .collect();
+        let setpoints: Vec<&Wire> = host
+            .iter()
+            .copied()
+            .filter(|w| w.cmd() == CMD_SET_INPUT_VEL)
+            .collect();
+        for w in &setpoints {
+            assert_eq!(w.data.len(), 8, "{fault}: {w:?}");
+        }
+        // Started on the wire before detection (in flight or done) vs after.
+        let started = |w: &Wire| w.t_us - SETPOINT_WIRE_US;
+        let last_before = setpoints
+            .iter()
+            .rfind(|w| started(w) < detected_us)
+            .unwrap_or_else(|| {
+                panic!("{fault}: {side} axis never got a setpoint before the fault")
+            });
+        before[i] = last_before.f32_at(0);
+        let after: Vec<&&Wire> = setpoints
+            .iter()
+            .filter(|w| started(w) >= detected_us)
+            .collect();
+        let first = after.first().unwrap_or_else(|| {
+            panic!("{fault}: no setpoint reached the {side} axis after the fault")
+        });
+        for w in &after {
+            assert_eq!(
+                w.f32_at(0),
+                0.0,
+                "{fault}: {side} axis got a non-zero (stale) setpoint after detection: {w:?}"
+            );
+        }
+        react_us[i] = first.t_us - detected_us;
+        assert!(
+            react_us[i] <= PERIOD_US,
+            "{fault}: stop reached the {side} axis {} us after detection (> one period, {PERIOD_US} us)",
+            react_us[i]
+        );
+        // The drop guard's IDLE is the last thing the host sends the axis.
+        let last = host.last().expect("frames to the axis");
+        assert!(
+            last.cmd() == CMD_SET_AXIS_STATE && last.u32_at(0) == 1,
+            "{fault}: the last host frame to the {side} axis must be Set_Axis_State(IDLE): {last:?}"
+        );
+        assert!(last.t_us >= first.t_us, "{fault}: IDLE before the stop");
+        idle_us[i] = last.t_us - detected_us;
+    }
+    let row = Row {
+        fault,
+        exit,
+        injected_us,
+        detected_us,
+        detected_by,
+        before,
+        react_us,
+        idle_us,
+    };
+    eprintln!("{}", table(std::slice::from_ref(&row)));
+    row
+}
+
+fn ms(us: u64) -> String {
+    format!("{:.3}", us as f64 / 1e3)
+}
+
+fn table(rows: &[Row]) -> String {
+    let mut s = String::from(
+        "| fault | exit | injected (s) | detected (s) | detected by | setpoint before, L / R (rev/s) | stop on wire, L / R (ms after detection) | IDLE, L / R (ms) |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {:.6} | {:.6} | {} | {:.3} / {:.3} | {} / {} | {} / {} |\n",
+            r.fault,
+            r.exit,
+            r.injected_us as f64 / 1e6,
+            r.detected_us as f64 / 1e6,
+            r.detected_by,
+            r.before[0],
+            r.before[1],
+            ms(r.react_us[0]),
+            ms(r.react_us[1]),
+            ms(r.idle_us[0]),
+            ms(r.idle_us[1]),
+        ));
+    }
+    s
+}
+
+fn camera_timeout() -> Row {
+    check(
+        "camera timeout",
+        "camera-timeout",
+        &[],
+        3,
+        "base stopped: camera: timeout",
+    )
+}
+
+fn model_error() -> Row {
+    check(
+        "model error",
+        "model-error",
+        &[],
+        4,
+        "base stopped: extractor inference failed",
+    )
+}
+
+fn overrun() -> Row {
+    check(
+        "deadline overrun (policy stop)",
+        "overrun",
+        &["--overrun-policy", "stop"],
+        4,
+        "base stopped: deadline overrun",
+    )
+}
+
+fn heartbeat_error() -> Row {
+    let row = check(
+        "ODrive heartbeat error bits",
+        "heartbeat-error",
+        &[],
+        3,
+        "base stopped: drive base: drive fault on right axis: error bits 0x00000020",
+    );
+    // The drive reports the bits in its next heartbeat (100 ms period).
+    assert!(
+        row.detected_us - row.injected_us <= 100_000,
+        "inject → heartbeat {} us",
+        row.detected_us - row.injected_us
+    );
+    row
+}
+
+fn panic_mid_motion() -> Row {
+    check("panic", "panic", &[], 101, "drop guard")
+}
+
+fn sigint() -> Row {
+    check(
+        "Ctrl-C (SIGINT)",
+        "sigint",
+        &[],
+        130,
+        "base stopped: stop requested",
+    )
+}
+
+fn assert_mid_motion(row: &Row) {
+    assert!(
+        row.before[0] != 0.0 && row.before[1] != 0.0,
+        "{}: must land while both wheels are driven: {row:?}",
+        row.fault
+    );
+}
+
+#[test]
+fn camera_timeout_exit_3_stop_on_both_axes_within_one_period() {
+    camera_timeout();
+}
+
+#[test]
+fn model_error_exit_4_stop_on_both_axes_within_one_period() {
+    model_error();
+}
+
+#[test]
+fn overrun_with_stop_policy_exit_4_stop_on_both_axes_within_one_period() {
+    overrun();
+}
+
+#[test]
+fn heartbeat_error_exit_3_stop_on_both_axes_within_one_period() {
+    assert_mid_motion(&heartbeat_error());
+}
+
+#[test]
+fn panic_exit_101_drop_guard_stop_on_both_axes_within_one_period() {
+    assert_mid_motion(&panic_mid_motion());
+}
+
+#[test]
+fn sigint_exit_130_stop_on_both_axes_within_one_period() {
+    assert_mid_motion(&sigint());
+}
+
+/// Without a fault the same flags run to the end: exit 0, and the log still ends with the
+/// stop and IDLE to both axes (the episode-end stop and the drop guard).
+#[test]
+fn no_fault_run_exits_0_and_ends_with_stop_and_idle() {
+    let log = temp_path("none.candump.log");
+    let out = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+        .args(FAST_MODELS)
+        .args([
+            "--backend",
+            "sim",
+            "--via-can",
+            "--sim-clock",
+            "--max-steps",
+            "6",
+        ])
+        .args(["--can-log", log.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let wire = parse_candump(&std::fs::read_to_string(&log).unwrap());
+    for (node, side) in NODES {
+        let host: Vec<&Wire> = wire
+            .iter()
+            .filter(|w| {
+                w.node() == node && matches!(w.cmd(), CMD_SET_INPUT_VEL | CMD_SET_AXIS_STATE)
+            })
+            .collect();
+        assert!(
+            host.iter()
+                .any(|w| w.cmd() == CMD_SET_INPUT_VEL && w.f32_at(0) != 0.0),
+            "{side}: the run drove the wheel"
+        );
+        let n = host.len();
+        assert!(n >= 2);
+        assert_eq!(host[n - 1].cmd(), CMD_SET_AXIS_STATE, "{side}");
+        assert_eq!(host[n - 1].u32_at(0), 1, "{side}: IDLE");
+        assert_eq!(host[n - 2].cmd(), CMD_SET_INPUT_VEL, "{side}");
+        assert_eq!(host[n - 2].f32_at(0), 0.0, "{side}: zero before IDLE");
+    }
+}
+
+/// The flags are refused where they cannot work, naming the fix (exit 2, nothing moved).
+#[test]
+fn sim_fault_and_can_log_flags_are_validated() {
+    let run = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+            .args(FAST_MODELS)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let o = run(&["--backend", "sim", "--sim-fault", "panic@3"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("add --via-can"));
+    let o = run(&["--backend", "sim", "--sim-fault", "gremlins@3"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown fault kind \"gremlins\""));
+    let o = run(&["--backend", "sim", "--can-log", "/tmp/x.log"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("add --via-can"));
+    let o = run(&["--backend", "can7", "--sim-fault", "camera-timeout@1"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("candump -l can7"));
+    let o = run(&[
+        "--backend",
+        "sim",
+        "--via-can",
+        "--can-log",
+        "/nonexistent/dir/x.log",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/dir/x.log"));
+}
+
+/// Every fault again, printed as one table for the closing note (`--nocapture`).
+#[test]
+fn reaction_time_table() {
+    let rows = vec![
+        camera_timeout(),
+        model_error(),
+        overrun(),
+        heartbeat_error(),
+        panic_mid_motion(),
+        sigint(),
+    ];
+    eprintln!(
+        "\n=== kprl-run --backend sim --via-can --sim-clock --sim-fault KIND@{STEP}: fault -> stop on the wire (bus clock, command period {} ms) ===\n{}",
+        ms(PERIOD_US),
+        table(&rows)
+    );
+}
