@@ -533,3 +533,37 @@ fn start_up_sequence_is_clear_errors_closed_loop_velocity_mode() {
         (1, 1)
     );
 }
+
+/// A motion that settles between two command periods still ends with zero velocity on the
+/// wire to both axes: the loop does not poll the base while it perceives, so a last slow
+/// setpoint would keep the wheels creeping until the next command.
+#[test]
+fn a_finished_motion_leaves_zero_setpoints_on_both_axes() {
+    let mut checked = 0;
+    for action in [Action::Forward, Action::TurnLeft, Action::TurnRight] {
+        for poll_ms in [1u32, 3, 5, 7, 13] {
+            let (mut d, t) = rig();
+            d.execute(action).unwrap();
+            let (_, t_end) = run_to_end(&mut d, t, poll_ms * MS);
+            // Let everything queued reach the wire (no further polls: the loop is perceiving).
+            d.advance_to(t_end + 5 * MS);
+            let frames = host_frames_after(&d, t);
+            for node in [0u8, 1] {
+                let last = frames
+                    .iter()
+                    .rfind(|(n, m, _)| *n == node && matches!(m, Msg::SetInputVel { .. }))
+                    .expect("setpoints");
+                assert!(
+                    is_zero_vel(&last.1),
+                    "{action:?}, poll {poll_ms} ms: node {node} left on {last:?}"
+                );
+                assert!(
+                    d.pair.left.input_vel() == 0.0 && d.pair.right.input_vel() == 0.0,
+                    "{action:?}, poll {poll_ms} ms: the drives hold a non-zero setpoint"
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert_eq!(checked, 30);
+}
