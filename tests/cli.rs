@@ -45,10 +45,14 @@ fn help_documents_every_flag_and_the_exit_codes() {
         "--latency-ms",
         "--overrun-policy",
         "--print-config",
+        "--via-can",
+        "--sim-fault",
+        "--can-log",
     ] {
         assert!(h.contains(flag), "--help lacks {flag}:\n{h}");
     }
     assert!(h.contains("Exit codes") && h.contains("130"), "{h}");
+    assert!(h.contains("101  panic"), "{h}");
 }
 
 #[test]
@@ -134,9 +138,12 @@ fn invalid_interface_name_is_rejected() {
 fn ctrl_c_stops_the_base_and_exits_130() {
     use std::io::{BufRead, BufReader};
     use std::process::Stdio;
+    // Through the CAN stack, with the bus logged: the stop must be on the wire too.
+    let log = std::env::temp_dir().join(format!("kprl-cli-ctrl-c-{}.log", std::process::id()));
     let mut child = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
         .args(FAST_MODELS)
         .args(["--backend", "sim", "--episodes", "50", "--latency-ms", "50"])
+        .args(["--via-can", "--can-log", log.to_str().unwrap()])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -163,6 +170,28 @@ fn ctrl_c_stops_the_base_and_exits_130() {
         so.contains("kprl-run summary") && so.contains("FAULT: stop requested"),
         "{so}"
     );
+    // The wire (candump log): per axis, the host's last Set_Input_Vel is zero and its last
+    // frame is Set_Axis_State(IDLE).
+    let text = std::fs::read_to_string(&log).unwrap();
+    for node in [0u16, 1] {
+        let host: Vec<(u16, String)> = text
+            .lines()
+            .filter_map(|l| {
+                let (_, frame) = l.rsplit_once(' ')?;
+                let (id, data) = frame.split_once('#')?;
+                let id = u16::from_str_radix(id, 16).ok()?;
+                (id >> 5 == node && matches!(id & 0x1F, 0x07 | 0x0D))
+                    .then(|| (id & 0x1F, data.to_string()))
+            })
+            .collect();
+        let last_vel = host.iter().rfind(|(c, _)| *c == 0x0D).expect("setpoints");
+        assert_eq!(last_vel.1, "0000000000000000", "node {node}: last setpoint");
+        assert_eq!(
+            host.last().unwrap(),
+            &(0x07, "01000000".to_string()),
+            "node {node}: IDLE last"
+        );
+    }
 }
 
 #[test]

@@ -19,7 +19,10 @@
 //! period). Times are bus timestamps; runs use `--sim-clock` (work takes no simulated time),
 //! so every number here is deterministic and independent of machine load.
 //!
-//! `reaction_time_table` prints the table for the closing note (`--nocapture`).
+//! `reaction_time_table` prints the table for the closing note (`--nocapture`), with every
+//! fault run twice: on `--sim-clock` (the asserted, deterministic numbers) and on kprl-run's
+//! default `--via-can` clock, where the loop's work between detection and stop takes the real
+//! time it takes on this machine (reported; bounded only loosely, the machine is shared).
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -101,12 +104,28 @@ fn temp_path(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-fn run(kind: &str, extra: &[&str]) -> (Output, Vec<Wire>) {
-    let log = temp_path(&format!("{kind}.candump.log"));
+/// Which clock the run uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Mode {
+    /// `--sim-clock`: work takes no simulated time; deterministic (the asserted numbers).
+    SimClock,
+    /// kprl-run's default for `--via-can`: perception, policy and the fault handling take the
+    /// real time they take on this machine, waits are skipped. Reported, and only loosely
+    /// bounded (the machine is shared; a test must not depend on its load).
+    RealTime,
+}
+
+fn run(kind: &str, extra: &[&str], mode: Mode) -> (Output, Vec<Wire>) {
+    let log = temp_path(&format!("{kind}-{mode:?}.candump.log"));
     let fault = format!("{kind}@{STEP}");
+    let clock: &[&str] = match mode {
+        Mode::SimClock => &["--sim-clock"],
+        Mode::RealTime => &[],
+    };
     let out = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
         .args(FAST_MODELS)
-        .args(["--backend", "sim", "--via-can", "--sim-clock"])
+        .args(["--backend", "sim", "--via-can"])
+        .args(clock)
         .args(["--episodes", "5", "--seed", "0"])
         .args(["--sim-fault", &fault, "--can-log", log.to_str().unwrap()])
         .args(extra)
@@ -134,6 +153,7 @@ fn injected_at_us(stderr: &str, kind: &str) -> u64 {
 #[derive(Debug, Clone)]
 struct Row {
     fault: &'static str,
+    mode: Mode,
     exit: i32,
     injected_us: u64,
     detected_us: u64,
@@ -153,8 +173,9 @@ fn check(
     extra: &[&str],
     exit: i32,
     stderr_says: &str,
+    mode: Mode,
 ) -> Row {
-    let (out, wire) = run(kind, extra);
+    let (out, wire) = run(kind, extra, mode);
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert_eq!(out.status.code(), Some(exit), "{fault}: stderr:\n{stderr}");
     assert!(stderr.contains(stderr_says), "{fault}: stderr:\n{stderr}");
@@ -222,9 +243,15 @@ fn check(
             );
         }
         react_us[i] = first.t_us - detected_us;
+        let bound = match mode {
+            Mode::SimClock => PERIOD_US,
+            // Only catches a stop that never came while the process ran (e.g. only at exit
+            // after a long wait); the measured value is what the table reports.
+            Mode::RealTime => 1_000_000,
+        };
         assert!(
-            react_us[i] <= PERIOD_US,
-            "{fault}: stop reached the {side} axis {} us after detection (> one period, {PERIOD_US} us)",
+            react_us[i] <= bound,
+            "{fault} ({mode:?}): stop reached the {side} axis {} us after detection (> {bound} us)",
             react_us[i]
         );
         // The drop guard's IDLE is the last thing the host sends the axis.
@@ -238,6 +265,7 @@ fn check(
     }
     let row = Row {
         fault,
+        mode,
         exit,
         injected_us,
         detected_us,
@@ -256,12 +284,16 @@ fn ms(us: u64) -> String {
 
 fn table(rows: &[Row]) -> String {
     let mut s = String::from(
-        "| fault | exit | injected (s) | detected (s) | detected by | setpoint before, L / R (rev/s) | stop on wire, L / R (ms after detection) | IDLE, L / R (ms) |\n|---|---|---|---|---|---|---|---|\n",
+        "| fault | clock | exit | injected (s) | detected (s) | detected by | setpoint before, L / R (rev/s) | stop on wire, L / R (ms after detection) | IDLE, L / R (ms) |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         s.push_str(&format!(
-            "| {} | {} | {:.6} | {:.6} | {} | {:.3} / {:.3} | {} / {} | {} / {} |\n",
+            "| {} | {} | {} | {:.6} | {:.6} | {} | {:.3} / {:.3} | {} / {} | {} / {} |\n",
             r.fault,
+            match r.mode {
+                Mode::SimClock => "sim",
+                Mode::RealTime => "real",
+            },
             r.exit,
             r.injected_us as f64 / 1e6,
             r.detected_us as f64 / 1e6,
@@ -277,43 +309,47 @@ fn table(rows: &[Row]) -> String {
     s
 }
 
-fn camera_timeout() -> Row {
+fn camera_timeout(mode: Mode) -> Row {
     check(
         "camera timeout",
         "camera-timeout",
         &[],
         3,
         "base stopped: camera: timeout",
+        mode,
     )
 }
 
-fn model_error() -> Row {
+fn model_error(mode: Mode) -> Row {
     check(
         "model error",
         "model-error",
         &[],
         4,
         "base stopped: extractor inference failed",
+        mode,
     )
 }
 
-fn overrun() -> Row {
+fn overrun(mode: Mode) -> Row {
     check(
         "deadline overrun (policy stop)",
         "overrun",
         &["--overrun-policy", "stop"],
         4,
         "base stopped: deadline overrun",
+        mode,
     )
 }
 
-fn heartbeat_error() -> Row {
+fn heartbeat_error(mode: Mode) -> Row {
     let row = check(
         "ODrive heartbeat error bits",
         "heartbeat-error",
         &[],
         3,
         "base stopped: drive base: drive fault on right axis: error bits 0x00000020",
+        mode,
     );
     // The drive reports the bits in its next heartbeat (100 ms period).
     assert!(
@@ -324,17 +360,18 @@ fn heartbeat_error() -> Row {
     row
 }
 
-fn panic_mid_motion() -> Row {
-    check("panic", "panic", &[], 101, "drop guard")
+fn panic_mid_motion(mode: Mode) -> Row {
+    check("panic", "panic", &[], 101, "drop guard", mode)
 }
 
-fn sigint() -> Row {
+fn sigint(mode: Mode) -> Row {
     check(
         "Ctrl-C (SIGINT)",
         "sigint",
         &[],
         130,
         "base stopped: stop requested",
+        mode,
     )
 }
 
@@ -348,32 +385,32 @@ fn assert_mid_motion(row: &Row) {
 
 #[test]
 fn camera_timeout_exit_3_stop_on_both_axes_within_one_period() {
-    camera_timeout();
+    camera_timeout(Mode::SimClock);
 }
 
 #[test]
 fn model_error_exit_4_stop_on_both_axes_within_one_period() {
-    model_error();
+    model_error(Mode::SimClock);
 }
 
 #[test]
 fn overrun_with_stop_policy_exit_4_stop_on_both_axes_within_one_period() {
-    overrun();
+    overrun(Mode::SimClock);
 }
 
 #[test]
 fn heartbeat_error_exit_3_stop_on_both_axes_within_one_period() {
-    assert_mid_motion(&heartbeat_error());
+    assert_mid_motion(&heartbeat_error(Mode::SimClock));
 }
 
 #[test]
 fn panic_exit_101_drop_guard_stop_on_both_axes_within_one_period() {
-    assert_mid_motion(&panic_mid_motion());
+    assert_mid_motion(&panic_mid_motion(Mode::SimClock));
 }
 
 #[test]
 fn sigint_exit_130_stop_on_both_axes_within_one_period() {
-    assert_mid_motion(&sigint());
+    assert_mid_motion(&sigint(Mode::SimClock));
 }
 
 /// Without a fault the same flags run to the end: exit 0, and the log still ends with the
@@ -458,16 +495,17 @@ fn sim_fault_and_can_log_flags_are_validated() {
 /// Every fault again, printed as one table for the closing note (`--nocapture`).
 #[test]
 fn reaction_time_table() {
-    let rows = vec![
-        camera_timeout(),
-        model_error(),
-        overrun(),
-        heartbeat_error(),
-        panic_mid_motion(),
-        sigint(),
-    ];
+    let mut rows = Vec::new();
+    for mode in [Mode::SimClock, Mode::RealTime] {
+        rows.push(camera_timeout(mode));
+        rows.push(model_error(mode));
+        rows.push(overrun(mode));
+        rows.push(heartbeat_error(mode));
+        rows.push(panic_mid_motion(mode));
+        rows.push(sigint(mode));
+    }
     eprintln!(
-        "\n=== kprl-run --backend sim --via-can --sim-clock --sim-fault KIND@{STEP}: fault -> stop on the wire (bus clock, command period {} ms) ===\n{}",
+        "\n=== kprl-run --backend sim --via-can [--sim-clock] --sim-fault KIND@{STEP}: fault -> stop on the wire (bus clock; command period {} ms; sim = --sim-clock, asserted <= 1 period; real = work in real time, reported) ===\n{}",
         ms(PERIOD_US),
         table(&rows)
     );
