@@ -15,7 +15,8 @@
 
 use core::fmt;
 use core::time::Duration;
-use drivers::odrive::{OdriveConfig, SimCanDrive};
+use drivers::inproc::InProcConfig;
+use drivers::odrive::{OdriveConfig, SimCanDrive, SimNodeConfig};
 use runtime::features::Features;
 use runtime::hal::{Camera, Clock, DriveBase, HalError};
 use runtime::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
@@ -272,7 +273,29 @@ impl ViaCanBase {
     /// Builds the bus and the two simulated nodes and runs the drive start-up sequence
     /// (Clear_Errors, closed loop, velocity mode) over the bus at `now`.
     pub fn start(sim: SimBackend, cfg: OdriveConfig, now: Instant) -> anyhow::Result<Self> {
-        let mut drive = SimCanDrive::new_at(cfg, now)?;
+        Self::started(sim, SimCanDrive::new_at(cfg, now)?, now)
+    }
+
+    /// [`Self::start`] with the simulated ODrives' own watchdog set to `drive_watchdog`
+    /// (`can.drive_watchdog_ms` in kprl-run; `None` disables it, as `enable_watchdog = False`).
+    pub fn start_with_drive_watchdog(
+        sim: SimBackend,
+        cfg: OdriveConfig,
+        drive_watchdog: Option<Duration>,
+        now: Instant,
+    ) -> anyhow::Result<Self> {
+        let node = |n| SimNodeConfig {
+            watchdog_timeout: drive_watchdog,
+            ..SimNodeConfig::new(n)
+        };
+        Self::started(
+            sim,
+            SimCanDrive::with_start(cfg, InProcConfig::default(), node, now)?,
+            now,
+        )
+    }
+
+    fn started(sim: SimBackend, mut drive: SimCanDrive, now: Instant) -> anyhow::Result<Self> {
         drive
             .start_and_wait(now)
             .map_err(|e| anyhow::anyhow!("simulated ODrive start-up over CAN failed: {e}"))?;

@@ -510,3 +510,46 @@ fn reaction_time_table() {
         table(&rows)
     );
 }
+
+/// The drive-side watchdog of the simulated ODrives is configured at start-up from
+/// `can.drive_watchdog_ms`. Set shorter than the loop's gap between motions (here L = 50 ms,
+/// in which the loop perceives and sends nothing), the drives disarm with
+/// WATCHDOG_TIMER_EXPIRED and kprl-run stops with exit 3; at the default 250 ms the same run
+/// finishes.
+#[test]
+fn configured_drive_watchdog_trips_when_the_loop_gap_is_longer() {
+    let cfg = temp_path("short-watchdog.toml");
+    std::fs::write(&cfg, "[can]\ndrive_watchdog_ms = 20\n").unwrap();
+    let log = temp_path("short-watchdog.candump.log");
+    let run = |config: Option<&std::path::Path>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_kprl-run"));
+        c.args(FAST_MODELS)
+            .args(["--backend", "sim", "--via-can", "--sim-clock"])
+            .args(["--latency-ms", "50", "--max-steps", "8"])
+            .args(["--can-log", log.to_str().unwrap()]);
+        if let Some(p) = config {
+            c.arg("--config").arg(p);
+        }
+        c.output().unwrap()
+    };
+    let o = run(None);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = run(Some(&cfg));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(3), "{err}");
+    assert!(err.contains("error bits 0x01000000"), "{err}");
+    // On the wire: a heartbeat with WATCHDOG_TIMER_EXPIRED (v0.6: 0x01000000) and IDLE state.
+    let wire = parse_candump(&std::fs::read_to_string(&log).unwrap());
+    assert!(
+        wire.iter().any(|w| w.cmd() == CMD_HEARTBEAT
+            && w.data.len() == 8
+            && w.u32_at(0) & 0x0100_0000 != 0
+            && w.data[4] == 1),
+        "no heartbeat with the watchdog bit"
+    );
+}

@@ -128,8 +128,16 @@ fn make_base<K: Clock + Clone + Send + Sync + 'static>(
     can_log: Option<&CanLog>,
 ) -> Result<(Box<dyn DriveBase>, Option<InProcBus>), Failure> {
     if args.via_can {
-        let mut base = ViaCanBase::start(sim.clone(), odrive_config(cfg), clock.now())
-            .map_err(Failure::hardware)?;
+        // The simulated drives' own watchdog is configured at start-up from the config, as
+        // the robot's ODrives are (by odrivetool) from the same value.
+        let drive_wd = std::time::Duration::from_millis(cfg.can.drive_watchdog_ms as u64);
+        let mut base = ViaCanBase::start_with_drive_watchdog(
+            sim.clone(),
+            odrive_config(cfg),
+            Some(drive_wd),
+            clock.now(),
+        )
+        .map_err(Failure::hardware)?;
         base.follow(clock.clone());
         base.inject(plan.clone());
         let bus = base.drive.bus().clone();
