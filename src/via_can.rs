@@ -10,7 +10,7 @@
 //! is also the bus clock's time base):
 //!
 //! ```text
-//! kprl-run: sim-fault camera-timeout@3: injected at t=1.234567 s (capture 3 returns a timeout)
+//! kprl-run: sim-fault camera-timeout@3: injected at t=1.885000 s (this capture returns a camera timeout)
 //! ```
 
 use core::fmt;
