@@ -136,14 +136,28 @@ fn invalid_interface_name_is_rejected() {
 
 #[test]
 fn ctrl_c_stops_the_base_and_exits_130() {
+    ctrl_c(false);
+}
+
+/// Through the CAN stack, with the bus logged: the stop (and IDLE) must be on the wire too.
+#[test]
+fn ctrl_c_via_can_ends_with_stop_and_idle_on_the_wire_and_exits_130() {
+    ctrl_c(true);
+}
+
+fn ctrl_c(via_can: bool) {
     use std::io::{BufRead, BufReader};
     use std::process::Stdio;
-    // Through the CAN stack, with the bus logged: the stop must be on the wire too.
     let log = std::env::temp_dir().join(format!("kprl-cli-ctrl-c-{}.log", std::process::id()));
+    let can: Vec<&str> = if via_can {
+        vec!["--via-can", "--can-log", log.to_str().unwrap()]
+    } else {
+        vec![]
+    };
     let mut child = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
         .args(FAST_MODELS)
         .args(["--backend", "sim", "--episodes", "50", "--latency-ms", "50"])
-        .args(["--via-can", "--can-log", log.to_str().unwrap()])
+        .args(can)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -170,6 +184,9 @@ fn ctrl_c_stops_the_base_and_exits_130() {
         so.contains("kprl-run summary") && so.contains("FAULT: stop requested"),
         "{so}"
     );
+    if !via_can {
+        return;
+    }
     // The wire (candump log): per axis, the host's last Set_Input_Vel is zero and its last
     // frame is Set_Axis_State(IDLE).
     let text = std::fs::read_to_string(&log).unwrap();
