@@ -357,10 +357,15 @@ fn pct(a: usize, b: usize) -> f64 {
 /// Pairs of views (A, B): 6 per test scene in 4 test scenes; B = A moved 0.3-0.8 m
 /// forward/sideways and rotated 5-20 deg, both navigable with a free view.
 fn pose_pairs(r: &Renderer) -> Vec<(u64, View, View)> {
+    pose_pairs_in(r, &TEST_SCENE_SEEDS[4..8], 1000)
+}
+
+/// [`pose_pairs`] in `seeds` with pose RNG seeds `rng_base + scene seed`.
+fn pose_pairs_in(r: &Renderer, seeds: &[u64], rng_base: u64) -> Vec<(u64, View, View)> {
     let mut pairs = Vec::new();
-    for &seed in &TEST_SCENE_SEEDS[4..8] {
+    for &seed in seeds {
         let scene = Scene::generate(seed);
-        let mut rng = Rng::new(1000 + seed);
+        let mut rng = Rng::new(rng_base + seed);
         let mut n = 0;
         while n < 6 {
             let a = random_free_pose(&scene, r, &mut rng);
@@ -566,4 +571,61 @@ fn global_recall_at_1_on_sim_views() {
         recalls[0]
     );
     assert!(recalls[1] >= 0.5, "int8 recall@1 {:.3}", recalls[1]);
+}
+
+/// Diagnostics: writes the test pairs (poses, BT.601 luma, z-depth) to `$KPRL_DUMP_PAIRS`
+/// (raw little-endian f32 files + `pairs.json`) for offline analysis. Run with
+/// `KPRL_DUMP_PAIRS=/tmp/pairs cargo test --release -p kprl --test perception_sim -- --ignored dump_pairs`.
+#[test]
+#[ignore = "diagnostics only"]
+fn dump_pairs() {
+    let Ok(dir) = std::env::var("KPRL_DUMP_PAIRS") else {
+        return;
+    };
+    let dir = PathBuf::from(dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let r = Renderer::new(W, H);
+    // `KPRL_DUMP_SET=lo:hi:rng_base`: other pairs (test scenes lo..hi, other poses) to check
+    // a setting on more than the test's pairs.
+    let pairs = match std::env::var("KPRL_DUMP_SET") {
+        Ok(v) => {
+            let p: Vec<u64> = v.split(':').map(|x| x.parse().unwrap()).collect();
+            pose_pairs_in(&r, &TEST_SCENE_SEEDS[p[0] as usize..p[1] as usize], p[2])
+        }
+        Err(_) => pose_pairs(&r),
+    };
+    let mut meta = Vec::new();
+    let write = |name: String, v: &[f32]| {
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        std::fs::write(dir.join(name), bytes).unwrap();
+    };
+    // Optionally the same poses rendered at `KPRL_DUMP_SCALE` times the resolution.
+    let s: u32 = std::env::var("KPRL_DUMP_SCALE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    let rs = Renderer::new(W * s, H * s);
+    for (i, (seed, a, b)) in pairs.iter().enumerate() {
+        for (tag, v) in [("a", a), ("b", b)] {
+            let mut frame = Frame::new(W * s, H * s);
+            let mut depth = vec![0.0f32; (W * H * s * s) as usize];
+            assert!(rs.render_with_depth(&Scene::generate(*seed), v.pose, &mut frame, &mut depth));
+            let mut g = vec![0.0f32; (W * H * s * s) as usize];
+            runtime::onnx_extractor::luma_into(&frame, &mut g);
+            write(format!("{i}_{tag}_gray.f32"), &g);
+            write(format!("{i}_{tag}_depth.f32"), &depth);
+        }
+        meta.push(serde_json::json!({
+            "seed": seed,
+            "a": [a.pose.x, a.pose.y, a.pose.yaw],
+            "b": [b.pose.x, b.pose.y, b.pose.yaw],
+        }));
+    }
+    let f = rs.focal_px() as f64;
+    let j = serde_json::json!({
+        "w": W * s, "h": H * s, "f": f, "cx": (W * s) as f64 / 2.0, "cy": (H * s) as f64 / 2.0,
+        "camera_height": CAMERA_HEIGHT, "pairs": meta,
+    });
+    std::fs::write(dir.join("pairs.json"), j.to_string()).unwrap();
+    eprintln!("wrote {} pairs to {}", pairs.len(), dir.display());
 }
