@@ -63,14 +63,21 @@ pub fn build_extractor(cfg: &Config) -> Result<Box<dyn Extractor>> {
         return Ok(Box::new(PatchExtractor::new(w, h)));
     };
     let shown = path.display().to_string();
-    let ex = OnnxExtractor::load(&path, &OnnxExtractorConfig::default())
+    let ex_cfg = OnnxExtractorConfig {
+        upsample: cfg.models.extractor_upsample as usize,
+        ..Default::default()
+    };
+    let ex = OnnxExtractor::load(&path, &ex_cfg)
         .with_context(|| format!("models.extractor = {:?}", cfg.models.extractor))?;
     if ex.input_size() != (w, h) {
         let (ew, eh) = ex.input_size();
         bail!(
-            "models.extractor = {shown:?} takes {ew}x{eh} input, but models.input_width x \
-             models.input_height is {w}x{h}: set them to {ew} and {eh}, or build the \
-             extractor at {w}x{h}"
+            "models.extractor = {shown:?} takes {ew}x{eh} frames (at models.extractor_upsample \
+             = {}), but models.input_width x models.input_height is {w}x{h}: set them to {ew} \
+             and {eh}, or build the extractor at {}x{}",
+            cfg.models.extractor_upsample,
+            w as i64 * cfg.models.extractor_upsample,
+            h as i64 * cfg.models.extractor_upsample
         );
     }
     Ok(Box::new(ex))

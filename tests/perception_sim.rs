@@ -64,52 +64,106 @@ struct ModelFiles {
     f32: PathBuf,
     int8: PathBuf,
     zeroed: PathBuf,
+    /// [`OnnxExtractorConfig::upsample`] the files are built for (graph input = this x
+    /// W x H).
+    upsample: usize,
 }
 
-/// Builds the f32 + int8 files (160x120, VLAD K=32, as `kprl-models build-xfeat`) and the
-/// negative-control file once per test binary.
-fn model_files() -> Option<&'static ModelFiles> {
-    static FILES: OnceLock<Option<ModelFiles>> = OnceLock::new();
-    FILES
-        .get_or_init(|| {
-            let wheel = wheel()?;
-            let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("perception_sim");
-            let t0 = std::time::Instant::now();
-            let cfg = models::xfeat::XFeatConfig {
-                width: W,
-                height: H,
-                ..Default::default()
-            };
-            let opts = kprl::xfeat_files::default_build_options(W, H);
-            let built =
-                models::build_xfeat_files(&wheel, &out, &cfg, &opts).expect("build_xfeat_files");
-            assert_eq!(built.len(), 2, "expected the f32 and the int8 file");
-            // Negative control: one conv layer zeroed (no global head needed).
-            let w = models::weights::read_xfeat_wheel(&wheel).expect("reading the wheel");
-            let mut sd = models::weights::StateDict::from_pt_bytes(&w.pt_bytes).expect("xfeat.pt");
-            sd.get_mut(ZEROED_LAYER).unwrap().data.fill(0.0);
-            let model = models::xfeat::build_xfeat(&sd, &models::xfeat::XFeatConfig::default())
-                .expect("building the zeroed graph");
-            let zeroed = out.join("xfeat_zeroed.onnx");
-            std::fs::write(&zeroed, models::onnx::encode(&model)).unwrap();
-            eprintln!(
-                "built {}, {}, {} in {:.1} s",
-                built[0].onnx.display(),
-                built[1].onnx.display(),
-                zeroed.display(),
-                t0.elapsed().as_secs_f64()
-            );
-            Some(ModelFiles {
-                f32: built[0].onnx.clone(),
-                int8: built[1].onnx.clone(),
-                zeroed,
-            })
+/// `frames` upsampled `s`x bilinearly per channel, as the extractor upsamples luma.
+fn upsampled(frames: &[Frame], s: u32) -> Vec<Frame> {
+    frames
+        .iter()
+        .map(|f| {
+            let (w, h) = (f.width as usize, f.height as usize);
+            let mut out = Frame::new(f.width * s, f.height * s);
+            let mut src = vec![0.0f32; w * h];
+            let mut dst = vec![0.0f32; w * h * (s * s) as usize];
+            for ch in 0..3 {
+                for (v, px) in src.iter_mut().zip(f.rgb.chunks_exact(3)) {
+                    *v = px[ch] as f32;
+                }
+                runtime::onnx_extractor::upsample_bilinear(&src, w, h, s as usize, &mut dst);
+                for (px, v) in out.rgb.chunks_exact_mut(3).zip(&dst) {
+                    px[ch] = v.round().clamp(0.0, 255.0) as u8;
+                }
+            }
+            out
         })
-        .as_ref()
+        .collect()
 }
 
-fn load(path: &Path) -> OnnxExtractor {
-    OnnxExtractor::load(path, &OnnxExtractorConfig::default()).expect("loading the extractor")
+/// Builds the f32 + int8 files (VLAD K=32, as `kprl-models build-xfeat`) and the
+/// negative-control file for `s`x detection scale (graph input `s W x s H`; s = 1 is the
+/// shipped default 160x120), once per test binary and scale. At s > 1 the VLAD head is fitted
+/// and int8 calibrated on the same training-scene renders as at s = 1, upsampled as the
+/// extractor will upsample them.
+fn model_files_at(s: u32) -> Option<&'static ModelFiles> {
+    static FILES: [OnceLock<Option<ModelFiles>>; 2] = [OnceLock::new(), OnceLock::new()];
+    let slot = match s {
+        1 => &FILES[0],
+        2 => &FILES[1],
+        _ => panic!("scale {s}"),
+    };
+    slot.get_or_init(|| {
+        let wheel = wheel()?;
+        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("perception_sim_x{s}"));
+        let t0 = std::time::Instant::now();
+        let cfg = models::xfeat::XFeatConfig {
+            width: W * s,
+            height: H * s,
+            ..Default::default()
+        };
+        let mut opts = kprl::xfeat_files::default_build_options(W, H);
+        if s > 1 {
+            let c = opts.calib.as_mut().unwrap();
+            c.frames = upsampled(&c.frames, s);
+            c.source = format!("{}, upsampled {s}x", c.source);
+        }
+        let built =
+            models::build_xfeat_files(&wheel, &out, &cfg, &opts).expect("build_xfeat_files");
+        assert_eq!(built.len(), 2, "expected the f32 and the int8 file");
+        // Negative control: one conv layer zeroed (no global head needed).
+        let w = models::weights::read_xfeat_wheel(&wheel).expect("reading the wheel");
+        let mut sd = models::weights::StateDict::from_pt_bytes(&w.pt_bytes).expect("xfeat.pt");
+        sd.get_mut(ZEROED_LAYER).unwrap().data.fill(0.0);
+        let zcfg = models::xfeat::XFeatConfig {
+            vlad: None,
+            int8: None,
+            ..cfg.clone()
+        };
+        let model = models::xfeat::build_xfeat(&sd, &zcfg).expect("building the zeroed graph");
+        let zeroed = out.join("xfeat_zeroed.onnx");
+        std::fs::write(&zeroed, models::onnx::encode(&model)).unwrap();
+        eprintln!(
+            "built {}, {}, {} in {:.1} s",
+            built[0].onnx.display(),
+            built[1].onnx.display(),
+            zeroed.display(),
+            t0.elapsed().as_secs_f64()
+        );
+        Some(ModelFiles {
+            f32: built[0].onnx.clone(),
+            int8: built[1].onnx.clone(),
+            zeroed,
+            upsample: s as usize,
+        })
+    })
+    .as_ref()
+}
+
+/// The shipped default: the graph takes the 160x120 frame.
+fn model_files() -> Option<&'static ModelFiles> {
+    model_files_at(1)
+}
+
+fn load(path: &Path, upsample: usize) -> OnnxExtractor {
+    let cfg = OnnxExtractorConfig {
+        upsample,
+        ..Default::default()
+    };
+    let ex = OnnxExtractor::load(path, &cfg).expect("loading the extractor");
+    assert_eq!(ex.input_size(), (W, H), "{}", path.display());
+    ex
 }
 
 // ---------------------------------------------------------------------------------------
@@ -294,7 +348,10 @@ fn depth_consistency(cam: &Pinhole, a: &View, b: &View) -> (usize, usize, usize)
     (ok, n, all)
 }
 
-/// What one pair gave for one extractor.
+/// Upper edges (px) of the reprojection-error histogram bins; the last bin is open.
+const HIST_EDGES: [f64; 6] = [1.0, 2.0, 3.0, 5.0, 8.0, 16.0];
+
+/// What one pair (or all pairs) gave for one extractor.
 #[derive(Clone, Copy, Debug, Default)]
 struct PairResult {
     kp_a: usize,
@@ -303,12 +360,44 @@ struct PairResult {
     within_3px: usize,
     /// Within 8 px: tells localisation errors (3-8 px) from gross mismatches.
     within_8px: usize,
+    /// Matches whose A keypoint sits on a depth discontinuity (its 3x3 depth window spans
+    /// more than 10 %; its back-projection is ill-defined), and how many of them are within
+    /// 3 px. Counted in `matches` / `within_3px` like all others; reported only.
+    on_depth_edge: usize,
+    on_depth_edge_within_3px: usize,
+    /// Reprojection-error histogram, bins ending at [`HIST_EDGES`] + one open bin.
+    hist: [usize; HIST_EDGES.len() + 1],
+}
+
+impl PairResult {
+    fn add(&mut self, p: &PairResult) {
+        self.kp_a += p.kp_a;
+        self.kp_b += p.kp_b;
+        self.matches += p.matches;
+        self.within_3px += p.within_3px;
+        self.within_8px += p.within_8px;
+        self.on_depth_edge += p.on_depth_edge;
+        self.on_depth_edge_within_3px += p.on_depth_edge_within_3px;
+        for (a, b) in self.hist.iter_mut().zip(&p.hist) {
+            *a += b;
+        }
+    }
 }
 
 fn extract(ex: &mut OnnxExtractor, f: &Frame) -> Box<Features> {
     let mut out = Features::boxed(W, H, ex.desc_dim());
     ex.extract(f, &mut out).expect("extract");
     out
+}
+
+/// The pixel (column, row) holding the continuous keypoint position `x, y` (keypoint
+/// coordinates put pixel `i`'s centre at `i`, i.e. its area is `[i - 0.5, i + 0.5)`; with
+/// `upsample` > 1 keypoints are sub-pixel, and truncating would pick the left/upper
+/// neighbour for a quarter of them).
+fn pixel_of(x: f32, y: f32) -> (usize, usize) {
+    let c = (x + 0.5).floor().clamp(0.0, (W - 1) as f32) as usize;
+    let r = (y + 0.5).floor().clamp(0.0, (H - 1) as f32) as usize;
+    (c, r)
 }
 
 fn reproject_pair(ex: &mut OnnxExtractor, cam: &Pinhole, a: &View, b: &View) -> PairResult {
@@ -322,28 +411,45 @@ fn reproject_pair(ex: &mut OnnxExtractor, cam: &Pinhole, a: &View, b: &View) -> 
         DEFAULT_RATIO,
         &mut m,
     );
-    let (mut within, mut within8) = (0, 0);
-    for p in &m.pairs {
-        let pa = &ka.keypoints[p.obs as usize];
-        let pb = &kb.keypoints[p.goal as usize];
-        // Keypoints are integer pixel indices; the pixel's centre is at +0.5.
-        let (c, r) = (pa.x as usize, pa.y as usize);
-        let z = a.depth[r * W as usize + c] as f64;
-        let world = cam.back_project(a.pose, pa.x as f64 + 0.5, pa.y as f64 + 0.5, z);
-        if let Some((u, v, _)) = cam.project(b.pose, world) {
-            let (ex_, ey) = (u - 0.5, v - 0.5);
-            let e = ((pb.x as f64 - ex_).powi(2) + (pb.y as f64 - ey).powi(2)).sqrt();
-            within += (e <= 3.0) as usize;
-            within8 += (e <= 8.0) as usize;
-        }
-    }
-    PairResult {
+    let mut res = PairResult {
         kp_a: ka.keypoints.len(),
         kp_b: kb.keypoints.len(),
         matches: m.pairs.len(),
-        within_3px: within,
-        within_8px: within8,
+        ..Default::default()
+    };
+    let w = W as usize;
+    for p in &m.pairs {
+        let pa = &ka.keypoints[p.obs as usize];
+        let pb = &kb.keypoints[p.goal as usize];
+        // The depth of the pixel holding the keypoint (the renderer samples depth at pixel
+        // centres); back-projected at the keypoint's own continuous position.
+        let (c, r) = pixel_of(pa.x, pa.y);
+        let z = a.depth[r * w + c] as f64;
+        let (lo, hi) = (r.saturating_sub(1)..=(r + 1).min(H as usize - 1))
+            .flat_map(|y| (c.saturating_sub(1)..=(c + 1).min(w - 1)).map(move |x| (y, x)))
+            .map(|(y, x)| a.depth[y * w + x])
+            .fold((f32::INFINITY, 0.0f32), |(lo, hi), d| {
+                (lo.min(d), hi.max(d))
+            });
+        let on_edge = hi > 1.1 * lo;
+        let world = cam.back_project(a.pose, pa.x as f64 + 0.5, pa.y as f64 + 0.5, z);
+        let e = match cam.project(b.pose, world) {
+            Some((u, v, _)) => {
+                ((pb.x as f64 + 0.5 - u).powi(2) + (pb.y as f64 + 0.5 - v).powi(2)).sqrt()
+            }
+            None => f64::INFINITY,
+        };
+        res.within_3px += (e <= 3.0) as usize;
+        res.within_8px += (e <= 8.0) as usize;
+        res.on_depth_edge += on_edge as usize;
+        res.on_depth_edge_within_3px += (on_edge && e <= 3.0) as usize;
+        let bin = HIST_EDGES
+            .iter()
+            .position(|&t| e <= t)
+            .unwrap_or(HIST_EDGES.len());
+        res.hist[bin] += 1;
     }
+    res
 }
 
 fn pct(a: usize, b: usize) -> f64 {
@@ -383,9 +489,19 @@ fn pose_pairs_in(r: &Renderer, seeds: &[u64], rng_base: u64) -> Vec<(u64, View, 
     pairs
 }
 
-/// Runs the reprojection check of all pairs for f32, int8 and the zeroed file and returns
-/// the percentages of matches within 3 px (f32, int8, zeroed) and the f32 match count.
-fn reprojection(files: &ModelFiles) -> (f64, f64, f64, usize, usize) {
+/// The reprojection check of all pairs for the f32, int8 and zeroed files of one scale.
+#[derive(Clone, Copy, Debug)]
+struct Reprojection {
+    /// % of matches within 3 px: f32, int8, zeroed.
+    f32: f64,
+    int8: f64,
+    zeroed: f64,
+    f32_matches: usize,
+    pairs: usize,
+}
+
+/// Runs the reprojection check of all pairs for f32, int8 and the zeroed file.
+fn reprojection(files: &ModelFiles) -> Reprojection {
     let t0 = std::time::Instant::now();
     let r = Renderer::new(W, H);
     let cam = Pinhole::new(&r);
@@ -406,10 +522,11 @@ fn reprojection(files: &ModelFiles) -> (f64, f64, f64, usize, usize) {
     assert!(n > 1000 && pct(ok, n) >= 95.0, "projection model is wrong");
 
     // 2. Matches of each extractor.
+    let s = files.upsample;
     let mut exs = [
-        ("f32", load(&files.f32)),
-        ("int8", load(&files.int8)),
-        ("zeroed", load(&files.zeroed)),
+        ("f32", load(&files.f32, s)),
+        ("int8", load(&files.int8, s)),
+        ("zeroed", load(&files.zeroed, s)),
     ];
     let mut totals = [PairResult::default(); 3];
     for (i, (seed, a, b)) in pairs.iter().enumerate() {
@@ -432,76 +549,123 @@ fn reprojection(files: &ModelFiles) -> (f64, f64, f64, usize, usize) {
                 p.kp_a,
                 p.kp_b
             );
-            let t = &mut totals[k];
-            t.kp_a += p.kp_a;
-            t.kp_b += p.kp_b;
-            t.matches += p.matches;
-            t.within_3px += p.within_3px;
-            t.within_8px += p.within_8px;
+            totals[k].add(&p);
         }
         eprintln!("{line}");
     }
+    let (gw, gh) = (W as usize * s, H as usize * s);
     for (k, (name, _)) in exs.iter().enumerate() {
         let t = totals[k];
         eprintln!(
-            "TOTAL {name}: {} / {} matches within 3 px = {:.1} % over {} pairs ({:.1} matches/pair; within 8 px {:.1} %)",
+            "TOTAL {name} ({gw}x{gh} graph, {W}x{H} frames): {} / {} matches within 3 px = {:.1} % over {} pairs ({:.1} matches/pair; within 8 px {:.1} %; on depth edges {} of which {} within 3 px; error histogram (px) <=1 {} | 1-2 {} | 2-3 {} | 3-5 {} | 5-8 {} | 8-16 {} | >16 {})",
             t.within_3px,
             t.matches,
             pct(t.within_3px, t.matches),
             pairs.len(),
             t.matches as f64 / pairs.len() as f64,
-            pct(t.within_8px, t.matches)
+            pct(t.within_8px, t.matches),
+            t.on_depth_edge,
+            t.on_depth_edge_within_3px,
+            t.hist[0],
+            t.hist[1],
+            t.hist[2],
+            t.hist[3],
+            t.hist[4],
+            t.hist[5],
+            t.hist[6],
         );
     }
     eprintln!("reprojection test took {:.1} s", t0.elapsed().as_secs_f64());
-    let f = pct(totals[0].within_3px, totals[0].matches);
-    let q = pct(totals[1].within_3px, totals[1].matches);
-    let z = pct(totals[2].within_3px, totals[2].matches);
-    (f, q, z, totals[0].matches, pairs.len())
+    Reprojection {
+        f32: pct(totals[0].within_3px, totals[0].matches),
+        int8: pct(totals[1].within_3px, totals[1].matches),
+        zeroed: pct(totals[2].within_3px, totals[2].matches),
+        f32_matches: totals[0].matches,
+        pairs: pairs.len(),
+    }
 }
 
-/// What holds on the sim pairs (measured: f32 96 / 162 = 59.3 %, int8 103 / 164 = 62.8 %,
-/// zeroed 9 / 100 = 9.0 %). The thresholds sit below the measured values with margin; the
-/// issue's 80 % criterion is the ignored test below, which fails.
+/// The shipped default (160x120 graph on 160x120 frames). Measured: f32 96 / 162 = 59.3 %,
+/// int8 103 / 164 = 62.8 %, zeroed 9 / 100 = 9.0 %: below the 80 % (see the
+/// module docs). The thresholds sit below the measured values with margin: a regression
+/// check of the default, and its negative control.
 #[test]
 fn reprojection_on_sim_renders() {
     let Some(files) = model_files() else { return };
-    let (f, q, z, n, pairs) = reprojection(files);
+    let r = reprojection(files);
     assert!(
-        n >= 4 * pairs,
-        "too few f32 matches: {n} over {pairs} pairs"
+        r.f32_matches >= 4 * r.pairs,
+        "too few f32 matches: {} over {} pairs",
+        r.f32_matches,
+        r.pairs
     );
-    assert!(f >= 50.0, "f32: {f:.1} % of matches within 3 px (< 50 %)");
-    assert!(q >= 50.0, "int8: {q:.1} % of matches within 3 px (< 50 %)");
+    assert!(
+        r.f32 >= 50.0,
+        "f32: {:.1} % of matches within 3 px (< 50 %)",
+        r.f32
+    );
+    assert!(
+        r.int8 >= 50.0,
+        "int8: {:.1} % of matches within 3 px (< 50 %)",
+        r.int8
+    );
     // Negative control: with one conv layer zeroed the check must fail (< 80 %), and far
     // below f32 (< 25 %).
     assert!(
-        z < 25.0,
-        "{ZEROED_LAYER} zeroed and still {z:.1} % within 3 px: the check has no power"
+        r.zeroed < 25.0,
+        "{ZEROED_LAYER} zeroed and still {:.1} % within 3 px: the check has no power",
+        r.zeroed
     );
 }
 
-/// The acceptance criterion, f32 >= 80 % within 3 px on sim pairs. NOT MET: the
-/// measured f32 value is 59.3 % (68.8 % with MIN_COVISIBLE = 0.8, 58.5 % without the
-/// covisibility requirement). The projection is not the cause: it is validated on the
-/// renders (99.2 % depth-consistent), and the residuals of the matches within 12 px have
-/// mean (0.05, -0.08) px, no bias. 85 % of the matches are within 8 px: most misses are
-/// 3-8 px off in random directions, i.e. a neighbouring texture corner or a shifted
-/// detection under the 0.3-0.8 m / 5-20 deg viewpoint change at 160x120.
-/// Run with `-- --ignored` to see it fail.
+/// The acceptance criterion, f32 >= 80 % within 3 px on the sim pairs, at 2x
+/// detection scale (`OnnxExtractorConfig::upsample = 2`: a 320x240 graph on the 160x120
+/// frames upsampled bilinearly; keypoints and the 3 px tolerance in 160x120 frame pixels).
+/// Measured: see the module docs. The negative control (one conv layer zeroed) must fail it.
 #[test]
-#[ignore = "fails: f32 reaches 59.3 % (< 80 %) on sim pairs; see the doc comment"]
 fn reprojection_f32_reaches_80_percent() {
-    let Some(files) = model_files() else { return };
-    let (f, q, _, _, _) = reprojection(files);
-    assert!(f >= 80.0, "f32: {f:.1} % of matches within 3 px (< 80 %)");
-    // int8 would be held to >= 60 % here.
-    assert!(q >= 60.0, "int8: {q:.1} % of matches within 3 px (< 60 %)");
+    let Some(files) = model_files_at(2) else {
+        return;
+    };
+    let r = reprojection(files);
+    assert!(
+        r.f32_matches >= 4 * r.pairs,
+        "too few f32 matches: {} over {} pairs",
+        r.f32_matches,
+        r.pairs
+    );
+    assert!(
+        r.f32 >= 80.0,
+        "f32: {:.1} % of matches within 3 px (< 80 %)",
+        r.f32
+    );
+    assert!(
+        r.int8 >= INT8_MIN_PCT,
+        "int8: {:.1} % of matches within 3 px (< {INT8_MIN_PCT} %)",
+        r.int8
+    );
+    assert!(
+        r.zeroed < 80.0 && r.zeroed < 25.0,
+        "{ZEROED_LAYER} zeroed and still {:.1} % within 3 px: the check has no power",
+        r.zeroed
+    );
 }
 
+/// What int8 is held to at 2x (set from its measurement, see the module docs).
+const INT8_MIN_PCT: f64 = 70.0;
+
+/// Recall@1 of the `global` output at the shipped default and at 2x detection scale.
 #[test]
 fn global_recall_at_1_on_sim_views() {
-    let Some(files) = model_files() else { return };
+    for s in [1, 2] {
+        let Some(files) = model_files_at(s) else {
+            return;
+        };
+        global_recall(files);
+    }
+}
+
+fn global_recall(files: &ModelFiles) {
     let r = Renderer::new(W, H);
     // 10 places in each of 4 test scenes, at least 1.5 m apart within a scene; the query of
     // each place is its pose moved 0.1-0.3 m and rotated 3-10 deg.
@@ -535,7 +699,7 @@ fn global_recall_at_1_on_sim_views() {
     let chance = 1.0 / db.len() as f64;
     let mut recalls = Vec::new();
     for (name, path) in [("f32", &files.f32), ("int8", &files.int8)] {
-        let mut ex = load(path);
+        let mut ex = load(path, files.upsample);
         assert!(ex.global_dim() > 0, "{name}: no global output");
         let g_db: Vec<Vec<f32>> = db
             .iter()
@@ -555,7 +719,8 @@ fn global_recall_at_1_on_sim_views() {
         }
         let recall = hits as f64 / queries.len() as f64;
         eprintln!(
-            "global recall@1 {name}: {hits} / {} = {:.1} % (chance {:.1} %; nearest in the right scene {same_scene} / {})",
+            "global recall@1 {name} (upsample {}): {hits} / {} = {:.1} % (chance {:.1} %; nearest in the right scene {same_scene} / {})",
+            files.upsample,
             queries.len(),
             100.0 * recall,
             100.0 * chance,
@@ -563,8 +728,9 @@ fn global_recall_at_1_on_sim_views() {
         );
         recalls.push(recall);
     }
-    // Measured: f32 39 / 40 = 97.5 %, int8 39 / 40 = 97.5 % (chance 1 / 40 = 2.5 %); the
-    // threshold sits well below the measurement and 20x above chance.
+    // Measured: f32 39 / 40 = 97.5 %, int8 39 / 40 = 97.5 % at upsample 1 (chance 1 / 40 =
+    // 2.5 %); at 2: see the module docs. The threshold sits well below the measurement and
+    // 20x above chance.
     assert!(
         recalls[0] >= 0.5,
         "f32 recall@1 {:.3} is not clearly above chance {chance:.3}",

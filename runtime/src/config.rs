@@ -97,6 +97,12 @@ pub struct ModelsConfig {
     /// Model input size; camera frames are resized to it.
     pub input_width: i64,
     pub input_height: i64,
+    /// Detection scale of an ONNX extractor: its file takes `extractor_upsample` times
+    /// `input_width x input_height` and frames are upsampled bilinearly before inference
+    /// (`runtime::onnx_extractor::OnnxExtractorConfig::upsample`). 1: the file takes the
+    /// frame size. 2 with a 320x240 file (`kprl-models build-xfeat --width 320 --height
+    /// 240`) meets issue 4's reprojection criterion, for about 4x the extraction time.
+    pub extractor_upsample: i64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -162,6 +168,7 @@ impl Default for ModelsConfig {
             policy: "keypointrl".into(),
             input_width: 160,
             input_height: 120,
+            extractor_upsample: 1,
         }
     }
 }
@@ -314,6 +321,14 @@ impl Config {
             32,
             1024,
             "px",
+        );
+        range_i(
+            &mut p,
+            "models.extractor_upsample",
+            m.extractor_upsample,
+            1,
+            4,
+            "",
         );
         for (key, v) in [
             ("models.input_width", m.input_width),

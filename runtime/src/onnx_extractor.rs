@@ -16,6 +16,10 @@
 //! `align_corners=False`, zero padding), so scores and descriptors match the reference code
 //! (which samples descriptors bicubically; we sample bilinearly).
 //!
+//! With [`OnnxExtractorConfig::upsample`] = s > 1 the graph takes s times the frame size:
+//! the frame's luma is upsampled bilinearly into the graph input, and keypoints come back in
+//! frame pixels ([`Extractor::input_size`] is the frame size).
+//!
 //! Post-processing never allocates; tract's own inference allocates its intermediate tensors.
 
 use std::path::Path;
@@ -74,9 +78,19 @@ pub mod contract {
 /// Post-processing settings.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OnnxExtractorConfig {
+    /// Detection scale: the graph's input is `upsample` times the frame size and frames are
+    /// upsampled bilinearly (PyTorch `align_corners=False`) before inference; keypoints are
+    /// reported in frame pixels (sub-pixel, `x = (x_in + 0.5) / upsample - 0.5`). 1: the
+    /// frame is the graph input. XFeat's descriptors live on a 1/8 grid (20x15 cells at
+    /// 160x120), too coarse to tell neighbouring keypoints apart; at 2 (a 320x240 graph
+    /// for 160x120 frames) the matches of the sim pairs reproject within 3 px for 88 %
+    /// instead of 59 % (tests/perception_sim.rs), for about 4x the inference time.
+    pub upsample: usize,
     /// Minimum keypoint probability (XFeat: 0.05).
     pub threshold: f32,
-    /// NMS window half-size in pixels: a window of `(2r+1)^2` (XFeat: 2, i.e. 5x5).
+    /// NMS window half-size in pixels of the graph input: a window of `(2r+1)^2` (XFeat: 2,
+    /// i.e. 5x5; measured better than the paper's radius 4 at 160x120 and at 2x, see
+    /// tests/perception_sim.rs).
     pub nms_radius: usize,
     /// Keypoints kept, at most [`MAX_KEYPOINTS`].
     pub max_keypoints: usize,
@@ -87,6 +101,7 @@ pub struct OnnxExtractorConfig {
 impl Default for OnnxExtractorConfig {
     fn default() -> Self {
         OnnxExtractorConfig {
+            upsample: 1,
             threshold: 0.05,
             nms_radius: 2,
             max_keypoints: MAX_KEYPOINTS,
@@ -128,6 +143,9 @@ pub enum LoadError {
     #[error("extractor config: {0}")]
     Config(String),
 }
+
+/// Largest [`OnnxExtractorConfig::upsample`].
+pub const MAX_UPSAMPLE: usize = 4;
 
 /// Allocation-free post-processing of the graph's outputs into [`Features`].
 #[derive(Clone, Debug)]
@@ -178,6 +196,15 @@ impl PostProcess {
         if !(cfg.threshold.is_finite() && cfg.threshold >= 0.0) {
             return Err(LoadError::Config(format!("threshold {}", cfg.threshold)));
         }
+        if !(1..=MAX_UPSAMPLE).contains(&cfg.upsample)
+            || width % cfg.upsample != 0
+            || height % cfg.upsample != 0
+        {
+            return Err(LoadError::Config(format!(
+                "upsample {} must be in 1..={MAX_UPSAMPLE} and divide the input {width}x{height}",
+                cfg.upsample
+            )));
+        }
         Ok(PostProcess {
             width,
             height,
@@ -222,15 +249,18 @@ impl PostProcess {
         self.nms_top_k(heatmap, &mut top);
 
         out.keypoints.clear();
-        out.width = self.width as u32;
-        out.height = self.height as u32;
+        let s = self.cfg.upsample;
+        out.width = (self.width / s) as u32;
+        out.height = (self.height / s) as u32;
         out.desc_dim = self.desc_dim;
+        let inv = 1.0 / s as f32;
         for c in &top {
+            // Pixel of the graph input; its centre at +0.5 in both images.
             let x = (c.idx as usize % self.width) as f32;
             let y = (c.idx as usize / self.width) as f32;
             let mut k = Keypoint {
-                x,
-                y,
+                x: (x + 0.5) * inv - 0.5,
+                y: (y + 0.5) * inv - 0.5,
                 score: c.score,
                 ..Default::default()
             };
@@ -408,6 +438,31 @@ pub fn luma_into(frame: &Frame, out: &mut [f32]) {
     }
 }
 
+/// Bilinear `s`x upsampling of the `w x h` image `src` into `dst` (`sw x sh`), as PyTorch's
+/// `F.interpolate(mode="bilinear", align_corners=False)`: output pixel `X` samples the
+/// source at `(X + 0.5) / s - 0.5`, clamped to the image. Never allocates.
+pub fn upsample_bilinear(src: &[f32], w: usize, h: usize, s: usize, dst: &mut [f32]) {
+    let (sw, sh) = (w * s, h * s);
+    debug_assert!(src.len() >= w * h && dst.len() >= sw * sh);
+    // One source coordinate along an axis: (i0, i1, fraction).
+    let tap = |o: usize, n: usize| -> (usize, usize, f32) {
+        let p = ((o as f32 + 0.5) / s as f32 - 0.5).clamp(0.0, (n - 1) as f32);
+        let i0 = p as usize;
+        (i0, (i0 + 1).min(n - 1), p - i0 as f32)
+    };
+    for oy in 0..sh {
+        let (y0, y1, ay) = tap(oy, h);
+        let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
+        let row = &mut dst[oy * sw..(oy + 1) * sw];
+        for (ox, d) in row.iter_mut().enumerate() {
+            let (x0, x1, ax) = tap(ox, w);
+            let top = r0[x0] + ax * (r0[x1] - r0[x0]);
+            let bot = r1[x0] + ax * (r1[x1] - r1[x0]);
+            *d = top + ay * (bot - top);
+        }
+    }
+}
+
 /// An ONNX extractor run by tract. See the module docs.
 pub struct OnnxExtractor {
     name: String,
@@ -418,6 +473,12 @@ pub struct OnnxExtractor {
     state: TypedSimpleState,
     /// Output indices of `keypoints`, `heatmap`, `feats`, `global`.
     outputs: [Option<usize>; 4],
+    /// [`OnnxExtractorConfig::upsample`]; `width x height` is the frame size, the graph
+    /// takes `upsample` times that.
+    upsample: usize,
+    /// Luma of the frame (`width * height`), when `upsample > 1`.
+    luma: Vec<f32>,
+    /// The graph input.
     gray: Vec<f32>,
     post: PostProcess,
 }
@@ -428,6 +489,7 @@ impl std::fmt::Debug for OnnxExtractor {
             .field("name", &self.name)
             .field("width", &self.width)
             .field("height", &self.height)
+            .field("upsample", &self.upsample)
             .field("desc_dim", &self.desc_dim)
             .field("global_dim", &self.global_dim)
             .finish()
@@ -636,14 +698,21 @@ impl OnnxExtractor {
             .or_else(|| meta(contract::META_NAME))
             .unwrap_or_else(|| "onnx".to_string());
         let post = PostProcess::new(w, h, desc_dim, cfg.clone())?;
+        let s = cfg.upsample;
         Ok(OnnxExtractor {
             name,
-            width: w as u32,
-            height: h as u32,
+            width: (w / s) as u32,
+            height: (h / s) as u32,
             desc_dim,
             global_dim,
             state,
             outputs,
+            upsample: s,
+            luma: if s > 1 {
+                vec![0.0; (w / s) * (h / s)]
+            } else {
+                Vec::new()
+            },
             gray: vec![0.0; w * h],
             post,
         })
@@ -652,6 +721,11 @@ impl OnnxExtractor {
     /// The post-processor (e.g. to inspect the last probability map).
     pub fn post(&self) -> &PostProcess {
         &self.post
+    }
+
+    /// [`OnnxExtractorConfig::upsample`]: the graph input is this times the frame size.
+    pub fn upsample(&self) -> usize {
+        self.upsample
     }
 }
 
@@ -684,8 +758,15 @@ impl Extractor for OnnxExtractor {
             });
         }
         out.clear();
-        luma_into(frame, &mut self.gray);
-        let shape = [1, 1, self.height as usize, self.width as usize];
+        let s = self.upsample;
+        let (w, h) = (self.width as usize, self.height as usize);
+        if s > 1 {
+            luma_into(frame, &mut self.luma);
+            upsample_bilinear(&self.luma, w, h, s, &mut self.gray);
+        } else {
+            luma_into(frame, &mut self.gray);
+        }
+        let shape = [1, 1, h * s, w * s];
         let input = Tensor::from_shape(&shape, &self.gray)
             .map_err(|_| PerceptionError::Inference("building the input tensor"))?;
         let res = self
@@ -744,6 +825,65 @@ mod tests {
             let n2: f32 = k.desc[..4].iter().map(|v| v * v).sum();
             assert!((n2 - 1.0).abs() < 1e-5);
         }
+    }
+
+    /// At upsample 2 the keypoints come back in frame pixels: graph pixel (5, 3) is frame
+    /// position (2.75, 1.75) (pixel centres: (5.5, 3.5) / 2 = (2.75, 1.75) + 0.5).
+    #[test]
+    fn post_process_maps_upsampled_keypoints_to_frame_pixels() {
+        let cfg = OnnxExtractorConfig {
+            upsample: 2,
+            ..Default::default()
+        };
+        let mut pp = PostProcess::new(16, 16, 4, cfg.clone()).unwrap();
+        let n = 4;
+        let mut logits = vec![0.0f32; 65 * n];
+        logits[(3 * 8 + 5) * n] = 10.0;
+        for cell in 1..n {
+            logits[64 * n + cell] = 20.0;
+        }
+        let heat = vec![1.0f32; n];
+        let feats = vec![1.0f32; 4 * n];
+        let mut out = Features::boxed(8, 8, 4);
+        pp.run(&logits, &heat, &feats, &mut out).unwrap();
+        assert_eq!((out.width, out.height), (8, 8));
+        assert_eq!(out.keypoints.len(), 1, "{:?}", out.keypoints);
+        assert_eq!((out.keypoints[0].x, out.keypoints[0].y), (2.75, 1.75));
+        // An upsample that does not divide the input is refused.
+        let bad = OnnxExtractorConfig {
+            upsample: 3,
+            ..Default::default()
+        };
+        assert!(PostProcess::new(16, 16, 4, bad).is_err());
+    }
+
+    /// `upsample_bilinear` is PyTorch's bilinear `align_corners=False` resize.
+    #[test]
+    fn upsample_bilinear_matches_pytorch() {
+        // 3x2 source, 2x: F.interpolate(torch.tensor([[[[0., 1., 2.], [3., 4., 5.]]]]),
+        // scale_factor=2, mode="bilinear", align_corners=False).
+        let src = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0];
+        let mut dst = [0.0f32; 24];
+        upsample_bilinear(&src, 3, 2, 2, &mut dst);
+        let want = [
+            [0.0, 0.25, 0.75, 1.25, 1.75, 2.0],
+            [0.75, 1.0, 1.5, 2.0, 2.5, 2.75],
+            [2.25, 2.5, 3.0, 3.5, 4.0, 4.25],
+            [3.0, 3.25, 3.75, 4.25, 4.75, 5.0],
+        ];
+        for (r, row) in want.iter().enumerate() {
+            for (c, v) in row.iter().enumerate() {
+                assert!(
+                    (dst[r * 6 + c] - v).abs() < 1e-6,
+                    "({r}, {c}): {}",
+                    dst[r * 6 + c]
+                );
+            }
+        }
+        // s = 1 copies.
+        let mut same = [0.0f32; 6];
+        upsample_bilinear(&src, 3, 2, 1, &mut same);
+        assert_eq!(same, src);
     }
 
     #[test]
