@@ -92,6 +92,47 @@ fn post_processing_and_matching_do_not_allocate() {
     );
 }
 
+/// At 2x detection scale (`upsample = 2`: 320x240 graph on 160x120 frames) the frame
+/// upsampling and the post-processing allocate nothing either.
+#[test]
+fn upsampling_and_post_processing_at_2x_do_not_allocate() {
+    let (fw, fh, d) = (160usize, 120usize, 64usize);
+    let (w, h) = (2 * fw, 2 * fh);
+    let n = (w / 8) * (h / 8);
+    let mut s = 7u64;
+    let logits: Vec<f32> = (0..65 * n).map(|_| 6.0 * lcg(&mut s)).collect();
+    let heat: Vec<f32> = (0..n).map(|_| lcg(&mut s)).collect();
+    let feats: Vec<f32> = (0..d * n).map(|_| lcg(&mut s) - 0.5).collect();
+    let luma: Vec<f32> = (0..fw * fh).map(|_| lcg(&mut s)).collect();
+    let mut gray = vec![0.0f32; w * h];
+    let cfg = OnnxExtractorConfig {
+        upsample: 2,
+        ..Default::default()
+    };
+    let mut pp = PostProcess::new(w, h, d, cfg).unwrap();
+    let mut a = Features::boxed(fw as u32, fh as u32, d);
+    let step = |pp: &mut PostProcess, a: &mut Features, gray: &mut [f32]| {
+        runtime::onnx_extractor::upsample_bilinear(&luma, fw, fh, 2, gray);
+        pp.run(&logits, &heat, &feats, a).unwrap();
+    };
+    step(&mut pp, &mut a, &mut gray); // warm-up
+    assert_eq!(a.keypoints.len(), 48);
+    assert_eq!((a.width, a.height), (fw as u32, fh as u32));
+    assert!(a
+        .keypoints
+        .iter()
+        .all(|k| k.x > -0.5 && k.x < fw as f32 && k.y > -0.5 && k.y < fh as f32));
+    let before = allocs();
+    for _ in 0..200 {
+        step(&mut pp, &mut a, &mut gray);
+    }
+    let allocs = allocs() - before;
+    assert_eq!(
+        allocs, 0,
+        "{allocs} allocations in 200 upsample + post-process steps"
+    );
+}
+
 #[test]
 fn report_allocations_of_a_full_extract() {
     let Some(wheel) = common::wheel() else { return };

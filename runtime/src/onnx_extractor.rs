@@ -10,11 +10,13 @@
 //! cell softmax over the 65 logits (64 cells + dustbin) and depth-to-space to a full-size
 //! probability map, NMS (a pixel is kept when it equals the max of its
 //! `(2r+1) x (2r+1)` window, r = 2 by default, as XFeat's 5x5 max-pool NMS) and threshold,
-//! score = probability x bilinear reliability (`heatmap`), the top-k (k <= 48), bilinear
+//! score = probability x bilinear reliability (`heatmap`), the top-k (k <= 48), bicubic
 //! sampling of the per-cell L2-normalised `feats` and a final L2 normalisation.
-//! Sampling positions follow XFeat's `InterpolateSparse2d` (grid `2 x / (W - 1) - 1`,
-//! `align_corners=False`, zero padding), so scores and descriptors match the reference code
-//! (which samples descriptors bicubically; we sample bilinearly).
+//! Sampling follows XFeat's `InterpolateSparse2d` (grid `2 x / (W - 1) - 1`,
+//! `align_corners=False`, zero padding; bilinear for the reliability, bicubic with
+//! PyTorch's A = -0.75 for descriptors), so scores and descriptors match the reference code.
+//! (Bicubic rather than bilinear descriptors: reprojection on the sim pairs 59.3 -> 65.4 %
+//! at 1x, 87.2 -> 89.5 % at 2x; tests/perception_sim.rs.)
 //!
 //! With [`OnnxExtractorConfig::upsample`] = s > 1 the graph takes s times the frame size:
 //! the frame's luma is upsampled bilinearly into the graph input, and keypoints come back in
@@ -350,14 +352,24 @@ impl PostProcess {
         acc
     }
 
+    /// Continuous cell-grid coordinates of pixel `(x, y)` as XFeat's `InterpolateSparse2d`:
+    /// `grid_sample(align_corners=False)` of `g = 2 x / (W - 1) - 1`, i.e.
+    /// `ix = ((g + 1) wc - 1) / 2`.
+    #[inline]
+    fn cell_coords(&self, x: f32, y: f32) -> (f32, f32) {
+        let (wc, hc) = self.grid();
+        (
+            x * wc as f32 / (self.width as f32 - 1.0).max(1.0) - 0.5,
+            y * hc as f32 / (self.height as f32 - 1.0).max(1.0) - 0.5,
+        )
+    }
+
     /// The four bilinear taps `(col, row, weight)` at pixel `(x, y)` on the cell grid;
     /// `None` where the tap falls outside (zero padding).
     #[inline]
     fn taps(&self, x: f32, y: f32) -> [(Option<usize>, Option<usize>, f32); 4] {
         let (wc, hc) = self.grid();
-        // grid_sample(align_corners=False) of g = 2 x / (W - 1) - 1: ix = ((g + 1) wc - 1) / 2.
-        let fx = x * wc as f32 / (self.width as f32 - 1.0).max(1.0) - 0.5;
-        let fy = y * hc as f32 / (self.height as f32 - 1.0).max(1.0) - 0.5;
+        let (fx, fy) = self.cell_coords(x, y);
         let (x0, y0) = (fx.floor(), fy.floor());
         let (ax, ay) = (fx - x0, fy - y0);
         let idx = |v: f32, n: usize| {
@@ -377,28 +389,38 @@ impl PostProcess {
         ]
     }
 
-    /// Bilinear sample of the per-cell L2-normalised `feats` at `(x, y)`, L2-normalised.
+    /// Bicubic sample (as XFeat's `InterpolateSparse2d("bicubic")`: PyTorch `grid_sample`
+    /// bicubic, A = -0.75, XFeat's grid mapping, zero padding) of the per-cell
+    /// L2-normalised `feats` at pixel `(x, y)` of the graph input, L2-normalised.
     fn sample_descriptor(&self, feats: &[f32], x: f32, y: f32, desc: &mut [f32; MAX_DESC_DIM]) {
         let (wc, hc) = self.grid();
         let plane = wc * hc;
         let d = self.desc_dim;
         desc.fill(0.0);
-        for (ix, iy, wgt) in self.taps(x, y) {
-            let (Some(ix), Some(iy)) = (ix, iy) else {
-                continue;
-            };
-            if wgt == 0.0 {
+        let (fx, fy) = self.cell_coords(x, y);
+        let (x0, y0) = (fx.floor(), fy.floor());
+        let (wx, wy) = (cubic_weights(fx - x0), cubic_weights(fy - y0));
+        for (j, wyj) in wy.iter().enumerate() {
+            let iy = y0 as i64 - 1 + j as i64;
+            if iy < 0 || iy >= hc as i64 || *wyj == 0.0 {
                 continue;
             }
-            let cell = iy * wc + ix;
-            let norm = (0..d)
-                .map(|c| feats[c * plane + cell] * feats[c * plane + cell])
-                .sum::<f32>()
-                .sqrt()
-                .max(1e-12);
-            let s = wgt / norm;
-            for (c, v) in desc[..d].iter_mut().enumerate() {
-                *v += s * feats[c * plane + cell];
+            for (i, wxi) in wx.iter().enumerate() {
+                let ix = x0 as i64 - 1 + i as i64;
+                let wgt = wxi * wyj;
+                if ix < 0 || ix >= wc as i64 || wgt == 0.0 {
+                    continue;
+                }
+                let cell = iy as usize * wc + ix as usize;
+                let norm = (0..d)
+                    .map(|c| feats[c * plane + cell] * feats[c * plane + cell])
+                    .sum::<f32>()
+                    .sqrt()
+                    .max(1e-12);
+                let s = wgt / norm;
+                for (c, v) in desc[..d].iter_mut().enumerate() {
+                    *v += s * feats[c * plane + cell];
+                }
             }
         }
         let norm = desc[..d]
@@ -411,6 +433,16 @@ impl PostProcess {
             *v /= norm;
         }
     }
+}
+
+/// PyTorch's cubic-convolution weights (A = -0.75) of the taps at offsets -1, 0, 1, 2 from
+/// `floor(p)`, for the fraction `t = p - floor(p)`.
+#[inline]
+fn cubic_weights(t: f32) -> [f32; 4] {
+    const A: f32 = -0.75;
+    let near = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let far = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+    [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
 }
 
 /// Inserts `c` into `top` (sorted by score descending) keeping at most `k` entries.
@@ -827,8 +859,9 @@ mod tests {
         }
     }
 
-    /// At upsample 2 the keypoints come back in frame pixels: graph pixel (5, 3) is frame
-    /// position (2.75, 1.75) (pixel centres: (5.5, 3.5) / 2 = (2.75, 1.75) + 0.5).
+    /// At upsample 2 the keypoints come back in frame pixels: graph pixel (5, 3), whose
+    /// centre is at (5.5, 3.5) graph pixels = (2.75, 1.75) frame pixels from the corner, is
+    /// keypoint (2.25, 1.25) (keypoint coordinates put pixel i's centre at i).
     #[test]
     fn post_process_maps_upsampled_keypoints_to_frame_pixels() {
         let cfg = OnnxExtractorConfig {
@@ -848,13 +881,28 @@ mod tests {
         pp.run(&logits, &heat, &feats, &mut out).unwrap();
         assert_eq!((out.width, out.height), (8, 8));
         assert_eq!(out.keypoints.len(), 1, "{:?}", out.keypoints);
-        assert_eq!((out.keypoints[0].x, out.keypoints[0].y), (2.75, 1.75));
+        assert_eq!((out.keypoints[0].x, out.keypoints[0].y), (2.25, 1.25));
         // An upsample that does not divide the input is refused.
         let bad = OnnxExtractorConfig {
             upsample: 3,
             ..Default::default()
         };
         assert!(PostProcess::new(16, 16, 4, bad).is_err());
+    }
+
+    /// PyTorch's bicubic weights: a partition of unity, interpolating at t = 0, and
+    /// `upsample_bicubic2d`'s values at t = 0.5 (-0.09375, 0.59375, 0.59375, -0.09375).
+    #[test]
+    fn cubic_weights_are_pytorchs() {
+        assert_eq!(cubic_weights(0.0), [0.0, 1.0, 0.0, 0.0]);
+        let h = cubic_weights(0.5);
+        for (a, b) in h.iter().zip([-0.09375, 0.59375, 0.59375, -0.09375]) {
+            assert!((a - b).abs() < 1e-6, "{h:?}");
+        }
+        for t in [0.1f32, 0.25, 0.7, 0.99] {
+            let w = cubic_weights(t);
+            assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6, "{t}: {w:?}");
+        }
     }
 
     /// `upsample_bilinear` is PyTorch's bilinear `align_corners=False` resize.
