@@ -1,14 +1,39 @@
 //! The converted XFeat extractor on simulator renders (issue 4, "Must show"):
 //!
-//! - `reprojection_on_sim_renders`: pairs of sim views with known z-depth and relative pose;
-//!   each match's A keypoint is back-projected with the rendered depth, moved into B's camera
-//!   and projected; the match counts when B's keypoint is within 3 px. Pairs: 24 in 4 test
-//!   scenes, B = A moved 0.3-0.8 m forward/sideways and rotated 5-20 deg, both navigable with
-//!   a free view, and >= `MIN_COVISIBLE` of A's pixels seen by B. Measured: f32 59.3 %,
-//!   int8 62.8 %, one conv layer zeroed 9.0 %. The issue's f32 >= 80 % criterion is NOT met;
-//!   it is kept as the ignored test `reprojection_f32_reaches_80_percent`. Before that, the
-//!   projection itself is validated on the renders (cross-view depth consistency of
-//!   reprojected pixels).
+//! - reprojection: pairs of sim views with known z-depth and relative pose; each match's A
+//!   keypoint is back-projected with the rendered depth of the pixel holding it, moved into
+//!   B's camera and projected; the match counts when B's keypoint is within 3 px (160x120
+//!   frame pixels). Pairs: 24 in 4 test scenes, B = A moved 0.3-0.8 m forward/sideways and
+//!   rotated 5-20 deg, both navigable with a free view, and >= `MIN_COVISIBLE` of A's pixels
+//!   seen by B. Before that, the projection itself is validated on the renders (cross-view
+//!   depth consistency of reprojected pixels: 99.2 %). Measured (tract, 3 px / 8 px):
+//!
+//!   | graph (frames 160x120) | f32 | int8 | one conv layer zeroed |
+//!   |---|---|---|---|
+//!   | 160x120, `upsample` 1 (shipped default) | 119/182 = 65.4 % / 86.8 % | 116/183 = 63.4 % | 11/133 = 8.3 % |
+//!   | 320x240, `upsample` 2 (2x detection scale) | 137/153 = 89.5 % / 94.8 % | 127/149 = 85.2 % | 5/99 = 5.1 % |
+//!
+//!   `reprojection_f32_reaches_80_percent` asserts the issue's criterion (f32 >= 80 %, and
+//!   int8 >= 70 %, the zeroed layer < 25 %) at 2x; `reprojection_on_sim_renders` keeps a
+//!   regression check of the 1x default (>= 50 %) and its negative control. Before this
+//!   work (bilinear descriptors, 1x): f32 96/162 = 59.3 %.
+//!
+//!   Why (numbers from `dump_pairs` + offline analysis, ORT on the same files): at 1x the
+//!   misses are mostly 3-16 px off on flat, repetitive texture (stripes), with the matched
+//!   B keypoint being the detection nearest to the true position: the true correspondent
+//!   was not detected (only 31 % of A's visible keypoints have a B keypoint within 3 px)
+//!   and XFeat's descriptors, on a 1/8 grid (20x15 cells at 160x120), cannot tell a
+//!   keypoint from its neighbour 4-8 px away, so the ratio test does not reject it. The
+//!   ground truth is not the cause: projection validated, residuals of near matches
+//!   unbiased, keypoints on depth discontinuities are ~9 % of matches. Detection at 2x
+//!   (graph 320x240 on the upsampled frame) gives 40 % repeatability and a 40x30
+//!   descriptor grid. Native 320x240 renders are worse (60 % at 3 px of 320x240), non-integer
+//!   scales in between too (224x168: 77 %, 256x192: 75 %); NMS radius 4 px (the setting's
+//!   number) instead of XFeat's 5x5 is no better (1x: 63 %; on 240 other pairs 65 % vs
+//!   69 %), nor soft-argmax sub-pixel refinement (+-1 point), nor XFeat's min cosine 0.82
+//!   (it removes < 1 % of matches: matched descriptors have cosine > 0.85).
+//!   On 240 other pairs (test scenes 0-23, other poses; `KPRL_DUMP_SET`) the 2x setting
+//!   gives 79.8 % (1x: 69.3 %): the 24 test pairs are a favourable draw at 2x.
 //! - `global_recall_at_1_on_sim_views`: place recognition with the `global` output, queries
 //!   from slightly moved/rotated poses against a database of places in 4 test scenes.
 //!
@@ -585,8 +610,8 @@ fn reprojection(files: &ModelFiles) -> Reprojection {
     }
 }
 
-/// The shipped default (160x120 graph on 160x120 frames). Measured: f32 96 / 162 = 59.3 %,
-/// int8 103 / 164 = 62.8 %, zeroed 9 / 100 = 9.0 %: below the issue's 80 % (see the
+/// The shipped default (160x120 graph on 160x120 frames). Measured: f32 119 / 182 = 65.4 %,
+/// int8 116 / 183 = 63.4 %, zeroed 11 / 133 = 8.3 %: below the issue's 80 % (see the
 /// module docs). The thresholds sit below the measured values with margin: a regression
 /// check of the default, and its negative control.
 #[test]
@@ -644,14 +669,15 @@ fn reprojection_f32_reaches_80_percent() {
         "int8: {:.1} % of matches within 3 px (< {INT8_MIN_PCT} %)",
         r.int8
     );
+    // Negative control: the zeroed layer fails the 80 % criterion, and by far (< 25 %).
     assert!(
-        r.zeroed < 80.0 && r.zeroed < 25.0,
+        r.zeroed < 25.0,
         "{ZEROED_LAYER} zeroed and still {:.1} % within 3 px: the check has no power",
         r.zeroed
     );
 }
 
-/// What int8 is held to at 2x (set from its measurement, see the module docs).
+/// What int8 is held to at 2x (measured 85.2 %; the issue sets no int8 threshold).
 const INT8_MIN_PCT: f64 = 70.0;
 
 /// Recall@1 of the `global` output at the shipped default and at 2x detection scale.
@@ -728,8 +754,8 @@ fn global_recall(files: &ModelFiles) {
         );
         recalls.push(recall);
     }
-    // Measured: f32 39 / 40 = 97.5 %, int8 39 / 40 = 97.5 % at upsample 1 (chance 1 / 40 =
-    // 2.5 %); at 2: see the module docs. The threshold sits well below the measurement and
+    // Measured: f32 and int8 40 / 40 at upsample 1 and 2 (chance 1 / 40 = 2.5 %; 39 / 40
+    // with bilinear descriptor sampling). The threshold sits well below the measurement and
     // 20x above chance.
     assert!(
         recalls[0] >= 0.5,
