@@ -24,11 +24,17 @@ fn xfeat_int8_matches_reproject_within_3px() {
     reprojection_check("int8", &path);
 }
 
+/// Textures of the shift (each must pass) and of the harder warp (judged over all: 12, as
+/// 3 gave ~55 matches, +-5 points of sampling noise around the 80 % threshold).
+const SHIFT_SEEDS: [u64; 3] = [1, 2, 3];
+const WARP_SEEDS: [u64; 12] = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12];
+
 fn reprojection_check(variant: &str, path: &std::path::Path) {
     let mut ex = load(path);
     for (i, (name, warp)) in warps().into_iter().enumerate() {
         let (mut good, mut all) = (0, 0);
-        for seed in [1, 2, 3] {
+        let seeds: &[u64] = if i == 0 { &SHIFT_SEEDS } else { &WARP_SEEDS };
+        for &seed in seeds {
             let r = check_pair(&mut ex, seed, &warp);
             println!(
                 "{variant} {name}, seed {seed}: {} / {} keypoints, {} matches, {:.1} % within 3 px, median error {:.2} px",
