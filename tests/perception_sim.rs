@@ -13,6 +13,9 @@
 //!   | 160x120, `upsample` 1 (shipped default) | 119/182 = 65.4 % / 86.8 % | 116/183 = 63.4 % | 11/133 = 8.3 % |
 //!   | 320x240, `upsample` 2 (2x detection scale) | 137/153 = 89.5 % / 94.8 % | 127/149 = 85.2 % | 5/99 = 5.1 % |
 //!
+//!   (At 2x with the VLAD head fitted and int8 calibrated on native 320x240 renders, as
+//!   `kprl-models build-xfeat --width 320 --height 240` does: f32 the same, int8 83.6 %.)
+//!
 //!   `reprojection_f32_reaches_80_percent` asserts the criterion (f32 >= 80 %, and
 //!   int8 >= 70 %, the zeroed layer < 25 %) at 2x; `reprojection_on_sim_renders` keeps a
 //!   regression check of the 1x default (>= 50 %) and its negative control. Before this
