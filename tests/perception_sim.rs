@@ -35,8 +35,10 @@
 //!   number) instead of XFeat's 5x5 is no better (1x: 63 %; on 240 other pairs 65 % vs
 //!   69 %), nor soft-argmax sub-pixel refinement (+-1 point), nor XFeat's min cosine 0.82
 //!   (it removes < 1 % of matches: matched descriptors have cosine > 0.85).
-//!   On 240 other pairs (test scenes 0-23, other poses; `KPRL_DUMP_SET`) the 2x setting
-//!   gives 79.8 % (1x: 69.3 %): the 24 test pairs are a favourable draw at 2x.
+//!   On 240 other pairs (test scenes 0-23, other poses; ignored test
+//!   `reprojection_on_more_pairs`) the 2x setting gives f32 79.8 %, int8 80.1 % (1x: 69.3 /
+//!   66.8 %): the 24 test pairs are a favourable draw at 2x, the criterion holds there only
+//!   just.
 //! - `global_recall_at_1_on_sim_views`: place recognition with the `global` output, queries
 //!   from slightly moved/rotated poses against a database of places in 4 test scenes.
 //!
@@ -528,17 +530,23 @@ struct Reprojection {
     pairs: usize,
 }
 
-/// Runs the reprojection check of all pairs for f32, int8 and the zeroed file.
+/// Runs the reprojection check of the test pairs for f32, int8 and the zeroed file.
 fn reprojection(files: &ModelFiles) -> Reprojection {
+    let r = Renderer::new(W, H);
+    let pairs = pose_pairs(&r);
+    assert!(pairs.len() >= 20);
+    reprojection_on(files, &pairs, true)
+}
+
+/// The reprojection check of `pairs` (per-pair lines when `verbose`).
+fn reprojection_on(files: &ModelFiles, pairs: &[(u64, View, View)], verbose: bool) -> Reprojection {
     let t0 = std::time::Instant::now();
     let r = Renderer::new(W, H);
     let cam = Pinhole::new(&r);
-    let pairs = pose_pairs(&r);
-    assert!(pairs.len() >= 20);
 
     // 1. The projection model agrees with the renderer's depth across views.
     let (mut ok, mut n) = (0, 0);
-    for (_, a, b) in &pairs {
+    for (_, a, b) in pairs {
         let (o, k, _) = depth_consistency(&cam, a, b);
         ok += o;
         n += k;
@@ -579,7 +587,9 @@ fn reprojection(files: &ModelFiles) -> Reprojection {
             );
             totals[k].add(&p);
         }
-        eprintln!("{line}");
+        if verbose {
+            eprintln!("{line}");
+        }
     }
     let (gw, gh) = (W as usize * s, H as usize * s);
     for (k, (name, _)) in exs.iter().enumerate() {
@@ -682,6 +692,36 @@ fn reprojection_f32_reaches_80_percent() {
 
 /// What int8 is held to at 2x (measured 85.2 %; the issue sets no int8 threshold).
 const INT8_MIN_PCT: f64 = 70.0;
+
+/// The reprojection check on 240 other pairs (test scenes 0-23, other pose seeds; same
+/// geometry as the test pairs), at 1x and 2x: the settings were chosen on the test pairs,
+/// this says how far they carry. Measured: 1x f32 1280 / 1846 = 69.3 %, int8 66.8 %, zeroed
+/// 3.9 %; 2x f32 1320 / 1654 = 79.8 %, int8 80.1 %, zeroed 4.2 %. Reports only
+/// (`-- --ignored more_pairs --nocapture`, about 2 min).
+#[test]
+#[ignore = "reports only; slow"]
+fn reprojection_on_more_pairs() {
+    let r = Renderer::new(W, H);
+    let mut pairs = Vec::new();
+    for (lo, hi, base) in [
+        (0, 4, 3000),
+        (4, 8, 5000),
+        (0, 4, 7000),
+        (4, 8, 9000),
+        (0, 8, 11000),
+        (8, 16, 13000),
+        (16, 24, 15000),
+    ] {
+        pairs.extend(pose_pairs_in(&r, &TEST_SCENE_SEEDS[lo..hi], base));
+    }
+    eprintln!("{} pairs", pairs.len());
+    for s in [1, 2] {
+        let Some(files) = model_files_at(s) else {
+            return;
+        };
+        reprojection_on(files, &pairs, false);
+    }
+}
 
 /// Recall@1 of the `global` output at the shipped default and at 2x detection scale.
 #[test]
