@@ -450,6 +450,19 @@ mod tests {
     }
 
     #[test]
+    fn extractor_upsample_is_range_checked() {
+        let c = Config::from_toml_str("[models]\nextractor_upsample = 2\n", "x").unwrap();
+        assert_eq!(c.models.extractor_upsample, 2);
+        let msg = Config::from_toml_str("[models]\nextractor_upsample = 0\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("models.extractor_upsample = 0 is out of range: allowed 1 ..= 4"),
+            "{msg}"
+        );
+    }
+
+    #[test]
     fn bad_enum_value_is_named() {
         let msg = Config::from_toml_str("[control]\noverrun_policy = \"ignore\"\n", "x")
             .unwrap_err()
