@@ -1,18 +1,12 @@
 //! The `kprl-run` command line: flags, config errors, missing hardware, exit codes.
 
 use std::process::{Command, Output};
+// The placeholder models (`support::FAST_MODELS`) keep these tests about the command line
+// fast and independent of the generated XFeat files;
+// `default_run_uses_xfeat_and_the_shipped_policy` runs the defaults.
+use support::{kprl_command, kprl_run};
 
-/// The placeholders keep these tests about the command line fast and independent of the
-/// generated XFeat files; `default_run_uses_xfeat_and_the_shipped_policy` runs the defaults.
-const FAST_MODELS: [&str; 4] = ["--extractor", "builtin:patch", "--policy", "builtin:servo"];
-
-fn kprl_run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-        .args(FAST_MODELS)
-        .args(args)
-        .output()
-        .expect("spawn kprl-run")
-}
+mod support;
 
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
@@ -154,8 +148,7 @@ fn ctrl_c(via_can: bool) {
     } else {
         vec![]
     };
-    let mut child = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-        .args(FAST_MODELS)
+    let mut child = kprl_command()
         .args(["--backend", "sim", "--episodes", "50", "--latency-ms", "50"])
         .args(can)
         .stdout(Stdio::piped())

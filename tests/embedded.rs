@@ -8,6 +8,9 @@
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use support::{kprl_command, FAST_MODELS};
+
+mod support;
 
 const BIN: &str = env!("CARGO_BIN_EXE_kprl-run");
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -45,15 +48,6 @@ fn is_root() -> bool {
 }
 
 /// A short deterministic sim episode's arguments.
-/// The placeholder models: fast, and independent of the generated XFeat files.
-const FAST_MODELS: [&str; 4] = ["--extractor", "builtin:patch", "--policy", "builtin:servo"];
-
-fn kprl() -> Command {
-    let mut c = Command::new(BIN);
-    c.args(FAST_MODELS);
-    c
-}
-
 fn sim_args(seed: u64, json: &Path) -> Vec<String> {
     [
         "--backend",
@@ -94,7 +88,7 @@ fn sim_clock_runs_repeat_exactly_and_never_overrun() {
     let d = tmp_dir("det");
     let (a, b) = (d.join("a.json"), d.join("b.json"));
     for j in [&a, &b] {
-        let o = run(kprl().args(sim_args(5, j)));
+        let o = run(kprl_command().args(sim_args(5, j)));
         assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     }
     let (ta, overruns) = trace(&a);
@@ -109,7 +103,7 @@ fn sim_clock_runs_repeat_exactly_and_never_overrun() {
 
     // Another seed is another episode: the trace must see the difference.
     let c = d.join("c.json");
-    let o = run(kprl().args(sim_args(6, &c)));
+    let o = run(kprl_command().args(sim_args(6, &c)));
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert_ne!(trace(&c).0, ta);
 }
@@ -117,7 +111,7 @@ fn sim_clock_runs_repeat_exactly_and_never_overrun() {
 #[test]
 fn sim_clock_is_refused_for_a_robot_backend() {
     // `lo` exists on every Linux machine, so this reaches the backend's own checks.
-    let o = run(kprl().args(["--backend", "lo", "--goal", "x.png", "--sim-clock"]));
+    let o = run(kprl_command().args(["--backend", "lo", "--goal", "x.png", "--sim-clock"]));
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("--sim-clock"), "{}", stderr(&o));
 }
@@ -161,7 +155,7 @@ fn aarch64_build_under_qemu_takes_the_same_actions_as_this_build() {
             xa.push("--via-can".into());
             aa.push("--via-can".into());
         }
-        let o = run(kprl().args(&xa));
+        let o = run(kprl_command().args(&xa));
         assert_eq!(o.status.code(), Some(0), "x86: {}", stderr(&o));
         let o = run(Command::new("qemu-aarch64")
             .args(["-L", "/usr/aarch64-linux-gnu"])
@@ -199,7 +193,7 @@ fn rt_knobs_are_granted_and_reported_as_root() {
         println!("SKIPPED: not root; the degraded path is tested below");
         return;
     }
-    let o = run(kprl().args(short_run()).arg("0").args(rt_flags()));
+    let o = run(kprl_command().args(short_run()).arg("0").args(rt_flags()));
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(0), "{e}");
     assert!(
@@ -332,7 +326,7 @@ fn bad_rt_values_are_refused_with_exit_2_before_anything_runs() {
         ),
         (["--cpu", "-1"], "--cpu -1 is out of range"),
     ] {
-        let o = run(kprl().args(short_run()).arg("0").args(args));
+        let o = run(kprl_command().args(short_run()).arg("0").args(args));
         let e = stderr(&o);
         assert_eq!(o.status.code(), Some(2), "{args:?}: {e}");
         assert!(e.contains(want), "{args:?}: {e}");

@@ -25,10 +25,12 @@
 //! time it takes on this machine (reported; bounded only loosely, the machine is shared).
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::Output;
+// Every run pins the placeholder models (`support::FAST_MODELS`): fast, no generated files.
+use support::{kprl_command, kprl_run};
 
-/// Pinned placeholder models (as in tests/cli.rs): fast, no generated files needed.
-const FAST_MODELS: [&str; 4] = ["--extractor", "builtin:patch", "--policy", "builtin:servo"];
+mod support;
+
 /// The control step every fault is injected at.
 const STEP: u32 = 3;
 /// Default node ids (`can.left_node_id`, `can.right_node_id`).
@@ -122,8 +124,7 @@ fn run(kind: &str, extra: &[&str], mode: Mode) -> (Output, Vec<Wire>) {
         Mode::SimClock => &["--sim-clock"],
         Mode::RealTime => &[],
     };
-    let out = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-        .args(FAST_MODELS)
+    let out = kprl_command()
         .args(["--backend", "sim", "--via-can"])
         .args(clock)
         .args(["--episodes", "5", "--seed", "0"])
@@ -418,8 +419,7 @@ fn sigint_exit_130_stop_on_both_axes_within_one_period() {
 #[test]
 fn no_fault_run_exits_0_and_ends_with_stop_and_idle() {
     let log = temp_path("none.candump.log");
-    let out = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-        .args(FAST_MODELS)
+    let out = kprl_command()
         .args([
             "--backend",
             "sim",
@@ -462,26 +462,19 @@ fn no_fault_run_exits_0_and_ends_with_stop_and_idle() {
 /// The flags are refused where they cannot work, naming the fix (exit 2, nothing moved).
 #[test]
 fn sim_fault_and_can_log_flags_are_validated() {
-    let run = |args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-            .args(FAST_MODELS)
-            .args(args)
-            .output()
-            .unwrap()
-    };
-    let o = run(&["--backend", "sim", "--sim-fault", "panic@3"]);
+    let o = kprl_run(&["--backend", "sim", "--sim-fault", "panic@3"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("add --via-can"));
-    let o = run(&["--backend", "sim", "--sim-fault", "gremlins@3"]);
+    let o = kprl_run(&["--backend", "sim", "--sim-fault", "gremlins@3"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown fault kind \"gremlins\""));
-    let o = run(&["--backend", "sim", "--can-log", "/tmp/x.log"]);
+    let o = kprl_run(&["--backend", "sim", "--can-log", "/tmp/x.log"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("add --via-can"));
-    let o = run(&["--backend", "can7", "--sim-fault", "camera-timeout@1"]);
+    let o = kprl_run(&["--backend", "can7", "--sim-fault", "camera-timeout@1"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("candump -l can7"));
-    let o = run(&[
+    let o = kprl_run(&[
         "--backend",
         "sim",
         "--via-can",
@@ -522,9 +515,8 @@ fn configured_drive_watchdog_trips_when_the_loop_gap_is_longer() {
     std::fs::write(&cfg, "[can]\ndrive_watchdog_ms = 20\n").unwrap();
     let log = temp_path("short-watchdog.candump.log");
     let run = |config: Option<&std::path::Path>| {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_kprl-run"));
-        c.args(FAST_MODELS)
-            .args(["--backend", "sim", "--via-can", "--sim-clock"])
+        let mut c = kprl_command();
+        c.args(["--backend", "sim", "--via-can", "--sim-clock"])
             .args(["--latency-ms", "50", "--max-steps", "8"])
             .args(["--can-log", log.to_str().unwrap()]);
         if let Some(p) = config {

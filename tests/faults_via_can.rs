@@ -31,7 +31,6 @@ use runtime::hal::{Camera, Clock, DriveBase, HalError};
 use runtime::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
 use runtime::perception::{Extractor, PerceptionError};
 use runtime::placeholder::PatchExtractor;
-use runtime::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use sim_backend::episode::sample_episodes_in_scene;
 use sim_backend::{Scene, SimBackend, SimConfig};
 use std::cell::Cell;
@@ -39,6 +38,12 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+// The policy is the simulator's shortest-path expert (`support::Expert`, as in
+// `tests/via_can.rs`): the episode does real motions, so faults land while the robot is
+// really driving.
+use support::{CaptureHook, Expert, ExtractHook, SpyCamera, SpyExtractor};
+
+mod support;
 
 /// The step (1-based) at which every fault is injected.
 const K: usize = 3;
@@ -46,23 +51,6 @@ const K: usize = 3;
 const POLL_N: usize = 5;
 /// Error bits raised in the right node (an arbitrary non-zero axis error).
 const AXIS_ERROR_BITS: u32 = 0x0000_0020;
-
-/// The simulator's shortest-path expert (as in `tests/via_can.rs`): the episode does real
-/// motions, so faults land while the robot is really driving.
-struct Expert(SimBackend);
-
-impl Policy for Expert {
-    fn name(&self) -> &str {
-        "expert"
-    }
-    fn reset(&mut self) {}
-    fn step(&mut self, _: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
-        let a = self.0.oracle_action().unwrap_or(Action::TurnLeft);
-        out.logits = [0.0; 3];
-        out.logits[a.index()] = 1.0;
-        Ok(())
-    }
-}
 
 /// When a fault was detected: on the bus clock (what reaction times are measured against)
 /// and on the loop clock.
@@ -109,27 +97,21 @@ impl Probe {
     }
 }
 
-/// The simulator's camera; capture number `timeout_at` returns `HalError::Timeout`.
-struct SpyCamera {
-    inner: sim_backend::SimCamera,
+/// Camera hook: capture number `at` returns `HalError::Timeout`.
+struct CameraTimeout {
     probe: Probe,
-    timeout_at: Option<usize>,
-    n: usize,
+    at: Option<usize>,
 }
 
-impl Camera for SpyCamera {
-    fn resolution(&self) -> (u32, u32) {
-        self.inner.resolution()
-    }
-    fn capture(&mut self, out: &mut Frame) -> Result<(), HalError> {
-        self.n += 1;
-        if Some(self.n) == self.timeout_at {
+impl CaptureHook for CameraTimeout {
+    fn before_capture(&mut self, n: usize) -> Result<(), HalError> {
+        if Some(n) == self.at {
             self.probe.detect();
             return Err(HalError::Timeout {
                 what: "camera frame",
             });
         }
-        self.inner.capture(out)
+        Ok(())
     }
 }
 
@@ -141,30 +123,21 @@ enum ExtractFault {
     Slow(Duration),
 }
 
-/// The placeholder extractor; call 0 is the goal image, call `K` is step `K`.
-struct SpyExtractor {
-    inner: PatchExtractor,
+/// Extractor hook around the placeholder; call 0 is the goal image, call `K` is step `K`.
+struct ExtractFaults {
     probe: Probe,
     fault: Option<ExtractFault>,
-    n: usize,
 }
 
-impl Extractor for SpyExtractor {
-    fn name(&self) -> &str {
-        "spy-placeholder"
-    }
-    fn input_size(&self) -> (u32, u32) {
-        self.inner.input_size()
-    }
-    fn desc_dim(&self) -> usize {
-        self.inner.desc_dim()
-    }
-    fn global_dim(&self) -> usize {
-        self.inner.global_dim()
-    }
-    fn extract(&mut self, frame: &Frame, out: &mut Features) -> Result<(), PerceptionError> {
-        let n = self.n;
-        self.n += 1;
+impl ExtractHook for ExtractFaults {
+    const NAME: &'static str = "spy-placeholder";
+    fn extract(
+        &mut self,
+        n: usize,
+        inner: &mut PatchExtractor,
+        frame: &Frame,
+        out: &mut Features,
+    ) -> Result<(), PerceptionError> {
         if n == K {
             match self.fault {
                 Some(ExtractFault::Error) => {
@@ -173,7 +146,7 @@ impl Extractor for SpyExtractor {
                 }
                 Some(ExtractFault::Slow(d)) => {
                     self.probe.clock.advance(d);
-                    let r = self.inner.extract(frame, out);
+                    let r = inner.extract(frame, out);
                     // The loop checks the deadline right after the (fast) match and policy
                     // stages; neither clock moves in between.
                     self.probe.detect();
@@ -182,7 +155,7 @@ impl Extractor for SpyExtractor {
                 None => {}
             }
         }
-        self.inner.extract(frame, out)
+        inner.extract(frame, out)
     }
 }
 
@@ -291,7 +264,13 @@ impl TapBase {
     }
 }
 
-type FaultLoop = ControlLoop<SpyCamera, TapBase, SimClock, SpyExtractor, Expert>;
+type FaultLoop = ControlLoop<
+    SpyCamera<sim_backend::SimCamera, CameraTimeout>,
+    TapBase,
+    SimClock,
+    SpyExtractor<ExtractFaults>,
+    Expert,
+>;
 
 struct Rig {
     lp: FaultLoop,
@@ -345,12 +324,13 @@ fn rig(faults: Faults, cfg: LoopConfig) -> Rig {
     sim.render_goal(&mut goal).unwrap();
     let tx_before_panic = Rc::new(Cell::new(None));
     let lp = ControlLoop::new(
-        SpyCamera {
-            inner: sim.camera(),
-            probe: probe.clone(),
-            timeout_at: faults.camera_timeout.then_some(K),
-            n: 0,
-        },
+        SpyCamera::new(
+            sim.camera(),
+            CameraTimeout {
+                probe: probe.clone(),
+                at: faults.camera_timeout.then_some(K),
+            },
+        ),
         TapBase {
             inner: base,
             probe: probe.clone(),
@@ -362,12 +342,13 @@ fn rig(faults: Faults, cfg: LoopConfig) -> Rig {
             tx_before_panic: tx_before_panic.clone(),
         },
         clock,
-        SpyExtractor {
-            inner: PatchExtractor::new(w, h),
-            probe: probe.clone(),
-            fault: faults.extract,
-            n: 0,
-        },
+        SpyExtractor::new(
+            PatchExtractor::new(w, h),
+            ExtractFaults {
+                probe: probe.clone(),
+                fault: faults.extract,
+            },
+        ),
         Expert(sim.clone()),
         cfg,
         stop,

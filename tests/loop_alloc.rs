@@ -1,7 +1,8 @@
 //! After warm-up, a control step allocates nothing in code we own: camera (simulator
 //! render), extractor and matching, policy, command and motion wait, stats.
 //!
-//! A counting global allocator counts allocations made on this test's thread while armed.
+//! A counting global allocator (`support::alloc`) counts allocations made on this test's
+//! thread while armed.
 
 use core::time::Duration;
 use runtime::clock::SimClock;
@@ -10,50 +11,14 @@ use runtime::msg::Frame;
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
 use sim_backend::episode::sample_episodes_in_scene;
 use sim_backend::{Scene, SimBackend, SimConfig};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
+use support::alloc::{count_allocs, Counting};
 
-struct Counting;
-
-thread_local! {
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-    static COUNT: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        let _ = ARMED.try_with(|a| {
-            if a.get() {
-                COUNT.with(|c| c.set(c.get() + 1));
-            }
-        });
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        let _ = ARMED.try_with(|a| {
-            if a.get() {
-                COUNT.with(|c| c.set(c.get() + 1));
-            }
-        });
-        unsafe { System.realloc(p, l, n) }
-    }
-}
+mod support;
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
-
-fn count_allocs(f: impl FnOnce()) -> u64 {
-    COUNT.with(|c| c.set(0));
-    ARMED.with(|a| a.set(true));
-    f();
-    ARMED.with(|a| a.set(false));
-    COUNT.with(|c| c.get())
-}
 
 #[test]
 fn control_steps_do_not_allocate_after_warm_up() {

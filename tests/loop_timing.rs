@@ -7,7 +7,7 @@ use runtime::clock::SimClock;
 use runtime::config::OverrunPolicy;
 use runtime::control::{ControlLoop, LoopConfig, LoopError, NeverArrive};
 use runtime::features::Features;
-use runtime::hal::{Camera, Clock, DriveBase, HalError};
+use runtime::hal::{Clock, DriveBase, HalError};
 use runtime::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
 use runtime::perception::{Extractor, PerceptionError};
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
@@ -18,6 +18,9 @@ use std::cell::RefCell;
 use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use support::{CaptureHook, ExtractHook, SpyCamera, SpyExtractor};
+
+mod support;
 
 const W: u32 = 160;
 const H: u32 = 120;
@@ -32,34 +35,28 @@ enum Event {
 
 type Log = Rc<RefCell<Vec<Event>>>;
 
-/// Camera spy: records capture times; can fail at a given capture or raise the stop flag.
-struct SpyCamera<C> {
-    inner: C,
+/// Camera spy hook: records capture times; can fail at a given capture or raise the stop flag.
+struct CaptureLog {
     clock: SimClock,
     log: Log,
     fail_at: Option<usize>,
     stop_at: Option<(usize, Arc<AtomicBool>)>,
-    n: usize,
 }
 
-impl<C: Camera> Camera for SpyCamera<C> {
-    fn resolution(&self) -> (u32, u32) {
-        self.inner.resolution()
-    }
-    fn capture(&mut self, out: &mut Frame) -> Result<(), HalError> {
-        self.n += 1;
+impl CaptureHook for CaptureLog {
+    fn before_capture(&mut self, n: usize) -> Result<(), HalError> {
         self.log.borrow_mut().push(Event::Capture(self.clock.now()));
         if let Some((k, flag)) = &self.stop_at {
-            if self.n == *k {
+            if n == *k {
                 flag.store(true, Ordering::SeqCst);
             }
         }
-        if Some(self.n) == self.fail_at {
+        if Some(n) == self.fail_at {
             return Err(HalError::Timeout {
                 what: "camera frame",
             });
         }
-        self.inner.capture(out)
+        Ok(())
     }
 }
 
@@ -87,33 +84,25 @@ impl<D: DriveBase> DriveBase for SpyBase<D> {
     }
 }
 
-/// The real (placeholder) extractor, plus simulated compute time per call taken from a
-/// schedule (cycled), so the loop's deadline logic can be driven exactly.
-struct TimedExtractor {
-    inner: PatchExtractor,
+/// Extractor hook: the real (placeholder) extraction, plus simulated compute time per call
+/// taken from a schedule (cycled), so the loop's deadline logic can be driven exactly.
+struct Timed {
     clock: SimClock,
     costs_ms: Vec<u64>,
-    n: usize,
 }
 
-impl Extractor for TimedExtractor {
-    fn name(&self) -> &str {
-        "timed-placeholder"
-    }
-    fn input_size(&self) -> (u32, u32) {
-        self.inner.input_size()
-    }
-    fn desc_dim(&self) -> usize {
-        self.inner.desc_dim()
-    }
-    fn global_dim(&self) -> usize {
-        self.inner.global_dim()
-    }
-    fn extract(&mut self, frame: &Frame, out: &mut Features) -> Result<(), PerceptionError> {
-        let cost = self.costs_ms[self.n % self.costs_ms.len()];
-        self.n += 1;
+impl ExtractHook for Timed {
+    const NAME: &'static str = "timed-placeholder";
+    fn extract(
+        &mut self,
+        n: usize,
+        inner: &mut PatchExtractor,
+        frame: &Frame,
+        out: &mut Features,
+    ) -> Result<(), PerceptionError> {
+        let cost = self.costs_ms[n % self.costs_ms.len()];
         self.clock.advance(Duration::from_millis(cost));
-        self.inner.extract(frame, out)
+        inner.extract(frame, out)
     }
 }
 
@@ -174,35 +163,37 @@ fn rig(motion_ms: u64) -> Rig {
 }
 
 type SpyLoop<P> = ControlLoop<
-    SpyCamera<sim_backend::SimCamera>,
+    SpyCamera<sim_backend::SimCamera, CaptureLog>,
     SpyBase<sim_backend::SimDriveBase>,
     SimClock,
-    TimedExtractor,
+    SpyExtractor<Timed>,
     P,
 >;
 
 fn build<P: Policy>(r: &Rig, costs_ms: Vec<u64>, cfg: LoopConfig, policy: P) -> SpyLoop<P> {
     ControlLoop::new(
-        SpyCamera {
-            inner: r.sim.camera(),
-            clock: r.clock.clone(),
-            log: r.log.clone(),
-            fail_at: None,
-            stop_at: None,
-            n: 0,
-        },
+        SpyCamera::new(
+            r.sim.camera(),
+            CaptureLog {
+                clock: r.clock.clone(),
+                log: r.log.clone(),
+                fail_at: None,
+                stop_at: None,
+            },
+        ),
         SpyBase {
             inner: r.sim.base(),
             clock: r.clock.clone(),
             log: r.log.clone(),
         },
         r.clock.clone(),
-        TimedExtractor {
-            inner: PatchExtractor::new(W, H),
-            clock: r.clock.clone(),
-            costs_ms,
-            n: 0,
-        },
+        SpyExtractor::new(
+            PatchExtractor::new(W, H),
+            Timed {
+                clock: r.clock.clone(),
+                costs_ms,
+            },
+        ),
         policy,
         cfg,
         r.stop.clone(),
@@ -338,7 +329,7 @@ fn stop_request_stops_the_base_before_returning() {
         loop_cfg(10, OverrunPolicy::Skip, 100),
         ServoPolicy::default(),
     );
-    lp.camera.stop_at = Some((5, r.stop.clone()));
+    lp.camera.hook.stop_at = Some((5, r.stop.clone()));
     let err = lp.run_episode(&r.goal, &mut NeverArrive).unwrap_err();
     assert_eq!(err, LoopError::Interrupted);
     let log = r.log.borrow();
@@ -367,7 +358,7 @@ fn camera_fault_stops_the_base() {
         loop_cfg(10, OverrunPolicy::Skip, 100),
         ServoPolicy::default(),
     );
-    lp.camera.fail_at = Some(3);
+    lp.camera.hook.fail_at = Some(3);
     let err = lp.run_episode(&r.goal, &mut NeverArrive).unwrap_err();
     assert_eq!(
         err,

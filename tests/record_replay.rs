@@ -4,22 +4,14 @@
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use support::{kprl_command, kprl_run};
+
+mod support;
 
 const STEPS: u32 = 60;
-
-/// The placeholder models: fast, and independent of the generated XFeat files.
-const FAST_MODELS: [&str; 4] = ["--extractor", "builtin:patch", "--policy", "builtin:servo"];
-
-fn kprl_run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-        .args(FAST_MODELS)
-        .args(args)
-        .output()
-        .expect("spawn kprl-run")
-}
 
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
@@ -347,8 +339,7 @@ fn via_can_recording_has_raw_can_frames() {
 fn sigkill_mid_episode_leaves_complete_chunks_readable_and_replayable() {
     let dir = tmp_dir();
     let path = dir.join("killed.mcap");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-        .args(FAST_MODELS)
+    let mut child = kprl_command()
         .args([
             "--backend",
             "sim",
@@ -437,6 +428,7 @@ fn sigkill_mid_episode_leaves_complete_chunks_readable_and_replayable() {
 
 mod alloc {
     //! Recording a step on the loop thread allocates nothing (the writer thread may).
+    use crate::support::alloc::{count_allocs, Counting};
     use core::time::Duration;
     use recorder::{EpisodeStart, Recorder, RecorderConfig};
     use runtime::clock::SimClock;
@@ -445,37 +437,9 @@ mod alloc {
     use runtime::placeholder::{PatchExtractor, ServoPolicy};
     use sim_backend::episode::sample_episodes_in_scene;
     use sim_backend::{Scene, SimBackend, SimConfig};
-    use std::alloc::{GlobalAlloc, Layout, System};
-    use std::cell::Cell;
     use std::sync::atomic::AtomicBool;
     use std::sync::Arc;
 
-    struct Counting;
-    thread_local! {
-        static ARMED: Cell<bool> = const { Cell::new(false) };
-        static COUNT: Cell<u64> = const { Cell::new(0) };
-    }
-    unsafe impl GlobalAlloc for Counting {
-        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-            let _ = ARMED.try_with(|a| {
-                if a.get() {
-                    COUNT.with(|c| c.set(c.get() + 1));
-                }
-            });
-            unsafe { System.alloc(l) }
-        }
-        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-            unsafe { System.dealloc(p, l) }
-        }
-        unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-            let _ = ARMED.try_with(|a| {
-                if a.get() {
-                    COUNT.with(|c| c.set(c.get() + 1));
-                }
-            });
-            unsafe { System.realloc(p, l, n) }
-        }
-    }
     #[global_allocator]
     static GLOBAL: Counting = Counting;
 
@@ -488,14 +452,14 @@ mod alloc {
     }
     impl StepObserver for Counted<'_> {
         fn after_step(&mut self, v: &StepView<'_>) {
-            let armed = v.record.step >= self.warm_up;
-            COUNT.with(|c| c.set(0));
-            ARMED.with(|a| a.set(armed));
-            self.rec.record_step(v, None, |_| {});
-            ARMED.with(|a| a.set(false));
-            if armed {
-                self.allocs += COUNT.with(|c| c.get());
+            if v.record.step >= self.warm_up {
+                let n = count_allocs(|| {
+                    self.rec.record_step(v, None, |_| {});
+                });
+                self.allocs += n;
                 self.counted += 1;
+            } else {
+                self.rec.record_step(v, None, |_| {});
             }
             // Give the writer time so the queue never fills (drops are not what is tested).
             std::thread::sleep(Duration::from_millis(2));

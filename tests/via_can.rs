@@ -11,29 +11,15 @@ use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, StepRecord};
 use runtime::hal::{Clock, DriveBase};
 use runtime::msg::{Action, Frame};
 use runtime::placeholder::PatchExtractor;
-use runtime::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use sim_backend::episode::sample_episodes_in_scene;
 use sim_backend::{Scene, SimBackend, SimConfig};
-use std::process::Command;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
+// The test policy is the simulator's shortest-path expert (`support::Expert`): it makes the
+// comparison about motion execution, not about a policy's luck.
+use support::{kprl_run, Expert};
 
-/// Test policy: the simulator's shortest-path expert (it sees the map). It makes the
-/// comparison about motion execution, not about a policy's luck.
-struct Expert(SimBackend);
-
-impl Policy for Expert {
-    fn name(&self) -> &str {
-        "expert"
-    }
-    fn reset(&mut self) {}
-    fn step(&mut self, _: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
-        let a = self.0.oracle_action().unwrap_or(Action::TurnLeft);
-        out.logits = [0.0; 3];
-        out.logits[a.index()] = 1.0;
-        Ok(())
-    }
-}
+mod support;
 
 struct Oracle(SimBackend);
 impl ArrivalCheck for Oracle {
@@ -163,24 +149,17 @@ fn the_bus_carries_velocity_setpoints_for_both_axes_and_ends_with_stops() {
 
 #[test]
 fn kprl_run_via_can_runs_an_episode_to_completion() {
-    let o = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
-        .args([
-            "--extractor",
-            "builtin:patch",
-            "--policy",
-            "builtin:servo",
-            "--backend",
-            "sim",
-            "--via-can",
-            "--episodes",
-            "1",
-            "--max-steps",
-            "60",
-            "--latency-ms",
-            "1",
-        ])
-        .output()
-        .unwrap();
+    let o = kprl_run(&[
+        "--backend",
+        "sim",
+        "--via-can",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "60",
+        "--latency-ms",
+        "1",
+    ]);
     let so = String::from_utf8_lossy(&o.stdout);
     assert!(
         o.status.success(),
