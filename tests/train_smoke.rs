@@ -23,6 +23,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
     let gdim = PatchExtractor::new(160, 120).global_dim();
     TrainConfig {
         arch: PolicyArch::new(gdim, Fusion::Paper),
+        extractor_upsample: 1,
         env: EnvConfig {
             reward: RewardKind::SelfSupervised,
             reward_cfg: RewardConfig {

@@ -126,6 +126,10 @@ struct TrainArgs {
     /// Extractor ONNX file the environments observe through (default: the generated XFeat).
     #[arg(long)]
     extractor: Option<PathBuf>,
+    /// Detection scale, as the runtime's `models.extractor_upsample`: the file takes frames
+    /// this many times the camera frame (e.g. 2 with `xfeat_320x240.onnx` for 160x120).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
+    extractor_upsample: u8,
     /// Save a checkpoint every N updates.
     #[arg(long, default_value_t = 5)]
     checkpoint_every: u64,
@@ -160,6 +164,9 @@ struct ProbeArgs {
     /// Extractor ONNX file (default: the generated XFeat).
     #[arg(long)]
     extractor: Option<PathBuf>,
+    /// Detection scale (see the training options).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
+    extractor_upsample: u8,
     /// Also write the reports as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -195,6 +202,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
     let fusion = fusion_of(a.variant);
     TrainConfig {
         arch: PolicyArch::new(global_dim, fusion),
+        extractor_upsample: a.extractor_upsample as usize,
         env: EnvConfig {
             reward: match a.reward {
                 Reward::SelfSupervised => RewardKind::SelfSupervised,
@@ -232,9 +240,14 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
 /// loads one extractor per worker thread.
 fn environments(
     extractor: &Option<PathBuf>,
+    upsample: usize,
 ) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
     let ex_path = extractor_path(extractor)?;
-    let probe = OnnxExtractor::load(&ex_path, &OnnxExtractorConfig::default())
+    let ecfg = OnnxExtractorConfig {
+        upsample,
+        ..OnnxExtractorConfig::default()
+    };
+    let probe = OnnxExtractor::load(&ex_path, &ecfg)
         .with_context(|| format!("loading the extractor {}", ex_path.display()))?;
     let global_dim = probe.global_dim();
     if global_dim == 0 {
@@ -250,7 +263,7 @@ fn environments(
         .collect();
     let exp = ex_path.clone();
     let factory: ExtractorFactory = Arc::new(move || {
-        OnnxExtractor::load(&exp, &OnnxExtractorConfig::default())
+        OnnxExtractor::load(&exp, &ecfg)
             .map(|e| Box::new(e) as Box<dyn Extractor + Send>)
             .map_err(|e| e.to_string())
     });
@@ -271,11 +284,13 @@ fn probe(p: ProbeArgs) -> Result<()> {
     if p.chunks == 0 || p.val_chunks == 0 || p.epochs == 0 || p.batch_envs == 0 {
         bail!("--chunks, --val-chunks, --epochs and --batch-envs must be at least 1");
     }
-    let (ex_path, global_dim, scenes, factory) = environments(&p.extractor)?;
+    let (ex_path, global_dim, scenes, factory) =
+        environments(&p.extractor, p.extractor_upsample as usize)?;
     // The default training settings (rollout 128, 8 environments), with this seed.
     let args = Cli::parse_from(["kprl-train", "--seed", &p.seed.to_string()]).train;
     let mut cfg = config_from_args(&args, global_dim);
     cfg.env.max_steps = p.max_steps;
+    cfg.extractor_upsample = p.extractor_upsample as usize;
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut trainer =
         Trainer::new(cfg.clone(), scenes, factory, None).map_err(anyhow::Error::msg)?;
@@ -351,7 +366,8 @@ fn train(a: TrainArgs) -> Result<()> {
     if a.workers == 0 || a.envs_per_worker == 0 || a.rollout == 0 {
         bail!("--workers, --envs-per-worker and --rollout must be at least 1");
     }
-    let (ex_path, global_dim, scenes, factory) = environments(&a.extractor)?;
+    let (ex_path, global_dim, scenes, factory) =
+        environments(&a.extractor, a.extractor_upsample as usize)?;
     let resume = a.resume && a.out.join("train_state.json").exists();
     let cfg = if resume {
         let p = a.out.join("train_config.json");

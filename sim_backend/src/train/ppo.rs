@@ -22,6 +22,10 @@ use crate::Scene;
 pub struct TrainConfig {
     pub arch: PolicyArch,
     pub env: EnvConfig,
+    /// Detection scale the environments' extractor ran at (`models.extractor_upsample` of
+    /// the runtime that deploys the policy must match; recorded, not used by the trainer).
+    #[serde(default = "one")]
+    pub extractor_upsample: usize,
     pub seed: u64,
     /// Total environment frames (policy steps) to train for.
     pub frames: u64,
@@ -105,6 +109,10 @@ impl UpdateStats {
             self.optimise_s
         )
     }
+}
+
+fn one() -> usize {
+    1
 }
 
 /// Resumable counters (saved as `train_state.json`).
