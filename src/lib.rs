@@ -1,6 +1,7 @@
 //! Wiring shared by the kprl binaries: exit codes, building the extractor and policy named
 //! in the config, and the run summary. Binaries stay thin; libraries stay free of CLI code.
 
+pub mod bench;
 pub mod eval;
 pub mod exit;
 pub mod record;

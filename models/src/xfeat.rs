@@ -433,6 +433,24 @@ pub(crate) fn build_graph(
     ))
 }
 
+/// The `kprl.version` metadata of an extractor file (without loading it into tract), or
+/// `None` when the file cannot be read or has none.
+pub fn file_version(path: &std::path::Path) -> Option<String> {
+    use prost::Message as _;
+    let bytes = std::fs::read(path).ok()?;
+    let m = pb::ModelProto::decode(bytes.as_slice()).ok()?;
+    m.metadata_props
+        .into_iter()
+        .find(|p| p.key == contract::META_VERSION)
+        .map(|p| p.value)
+}
+
+/// Whether `path` was written by this converter's graph layout ([`XFEAT_ONNX_VERSION`]):
+/// files from an older layout must be rebuilt.
+pub fn is_current_layout(path: &std::path::Path) -> bool {
+    file_version(path).is_some_and(|v| v.split_whitespace().next() == Some(XFEAT_ONNX_VERSION))
+}
+
 /// The metadata_props of an XFeat extractor file (see `models/README.md`).
 pub fn metadata(cfg: &XFeatConfig, global_dim: usize) -> Vec<(String, String)> {
     let kv = |k: &str, v: String| (k.to_string(), v);

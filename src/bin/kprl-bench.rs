@@ -1,0 +1,359 @@
+//! `kprl-bench`: latency figures of the real loop and of the ONNX files (issue 8).
+//!
+//! ```text
+//! kprl-bench loop --steps 1000            # the real loop on the sim, via CAN: p50..max per stage
+//! kprl-bench onnx FILE.. --write DIR      # raw tract inference time, inputs/outputs for ORT
+//! kprl-bench profile FILE                 # tract time per node and per op kind
+//! ```
+//! `scripts/bench_vs_ort.py` drives `onnx` and runs the same files and inputs in onnxruntime.
+//! All timings are single-threaded (tract runs on the calling thread).
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context as _, Result};
+use clap::{Parser, Subcommand};
+use kprl::bench::{quantile, RawModel, SimBench};
+use runtime::config::Config;
+use runtime::hal::DriveBase as _;
+use runtime::stats::{fmt_ns, LoopStats, Stage};
+use serde_json::json;
+
+#[derive(Parser)]
+#[command(
+    name = "kprl-bench",
+    version,
+    about = "Latency benchmarks of the kprl loop and models"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Runs N steps of the real control loop on the simulator and prints p50/p99/p99.9/max
+    /// per stage and the deadline jitter (table, and JSON with --json).
+    Loop {
+        /// Measured steps (after --warmup steps that are not counted).
+        #[arg(long, default_value_t = 1000)]
+        steps: u32,
+        #[arg(long, default_value_t = 20)]
+        warmup: u32,
+        /// Robot configuration (TOML); default: built-in defaults.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Extractor (as models.extractor): xfeat, xfeat-int8, builtin:patch or a path.
+        #[arg(long)]
+        extractor: Option<String>,
+        /// Policy (as models.policy): keypointrl, keypointrl-int8, builtin:servo or a path.
+        #[arg(long)]
+        policy: Option<String>,
+        /// Build (if needed) and use the generated XFeat files at this size, e.g. 256x256.
+        #[arg(long, value_name = "WxH")]
+        size: Option<String>,
+        /// Latency budget L in ms (overrides control.latency_ms).
+        #[arg(long)]
+        latency_ms: Option<f64>,
+        /// Drive the simulator directly instead of through the CAN stack (ODrive over the
+        /// in-process bus, the default: the command stage then ends with frames on the bus).
+        #[arg(long)]
+        direct: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write the figures as JSON to this file ("-" for stdout).
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Times raw tract inference of ONNX files on fixed inputs (no pre/post-processing).
+    Onnx {
+        files: Vec<PathBuf>,
+        #[arg(long, default_value_t = 300)]
+        iters: usize,
+        #[arg(long, default_value_t = 30)]
+        warmup: usize,
+        /// Write each file's inputs and tract outputs as raw little-endian f32 to
+        /// DIR/<file stem>/<name>.bin (for scripts/bench_vs_ort.py).
+        #[arg(long)]
+        write: Option<PathBuf>,
+        /// Print one JSON line per file instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// tract time per node (median over --iters runs) and per op kind.
+    Profile {
+        file: PathBuf,
+        #[arg(long, default_value_t = 100)]
+        iters: usize,
+        /// Show this many of the slowest nodes.
+        #[arg(long, default_value_t = 25)]
+        top: usize,
+    },
+}
+
+fn main() {
+    if let Err(e) = try_main() {
+        eprintln!("kprl-bench: {e:#}");
+        std::process::exit(2);
+    }
+}
+
+fn try_main() -> Result<()> {
+    match Cli::parse().cmd {
+        Cmd::Loop {
+            steps,
+            warmup,
+            config,
+            extractor,
+            policy,
+            size,
+            latency_ms,
+            direct,
+            seed,
+            json,
+        } => {
+            let mut cfg = match &config {
+                Some(p) => {
+                    Config::from_file(p).with_context(|| format!("loading {}", p.display()))?
+                }
+                None => Config::default(),
+            };
+            if let Some(s) = &size {
+                let (w, h) = parse_size(s)?;
+                let (f, q) = kprl::bench::ensure_xfeat_sized(w, h)?;
+                let name = extractor.as_deref().unwrap_or(&cfg.models.extractor);
+                cfg.models.extractor = match name {
+                    "xfeat" => f.display().to_string(),
+                    "xfeat-int8" => q.display().to_string(),
+                    other => {
+                        anyhow::bail!("--size needs --extractor xfeat or xfeat-int8, not {other:?}")
+                    }
+                };
+                cfg.models.input_width = w as i64;
+                cfg.models.input_height = h as i64;
+            } else if let Some(e) = extractor {
+                cfg.models.extractor = e;
+            }
+            if let Some(p) = policy {
+                cfg.models.policy = p;
+            }
+            if let Some(l) = latency_ms {
+                cfg.control.latency_ms = l;
+            }
+            anyhow::ensure!(
+                cfg.control.spin_us > 0,
+                "control.spin_us must be > 0 for kprl-bench (it tells deadline waits from motion polls)"
+            );
+            run_loop(&cfg, steps, warmup, !direct, seed, json.as_deref())
+        }
+        Cmd::Onnx {
+            files,
+            iters,
+            warmup,
+            write,
+            json,
+        } => {
+            for f in &files {
+                onnx_one(f, iters, warmup, write.as_deref(), json)?;
+            }
+            Ok(())
+        }
+        Cmd::Profile { file, iters, top } => profile(&file, iters, top),
+    }
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once('x')
+        .with_context(|| format!("--size {s:?}: expected WxH, e.g. 256x256"))?;
+    Ok((w.parse()?, h.parse()?))
+}
+
+/// CPU model, core count and load average: every figure is quoted with the machine.
+fn machine() -> serde_json::Value {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(0);
+    let load = std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default();
+    json!({ "cpu": cpu, "cores": cores, "loadavg": load })
+}
+
+fn run_loop(
+    cfg: &Config,
+    steps: u32,
+    warmup: u32,
+    via_can: bool,
+    seed: u64,
+    json_out: Option<&Path>,
+) -> Result<()> {
+    let extractor = kprl::wiring::build_extractor(cfg)?;
+    let policy = kprl::wiring::build_policy(cfg, extractor.global_dim())?;
+    let (ext, pol) = (extractor.name().to_string(), policy.name().to_string());
+    let (w, h) = extractor.input_size();
+    let mut b = SimBench::new(cfg, extractor, policy, via_can, 8, seed)?;
+    let max_steps = cfg.control.max_steps.max(1) as u32;
+    let load0 = machine();
+    eprintln!(
+        "kprl-bench: {warmup} + {steps} steps, {ext} + {pol} at {w}x{h}, L = {} ms, {}",
+        cfg.control.latency_ms,
+        if via_can {
+            "ODrive over the in-process CAN bus"
+        } else {
+            "direct sim base"
+        }
+    );
+    let mut arrival = runtime::control::NeverArrive;
+    let mut in_episode = 0u32;
+    for i in 0..warmup + steps {
+        if i == warmup {
+            b.lp.stats = LoopStats::new();
+        }
+        if in_episode == max_steps || b.sim.episode_done() {
+            b.next_episode()?;
+            in_episode = 0;
+        }
+        b.lp.step(in_episode, &mut arrival)
+            .map_err(|e| anyhow::anyhow!("step {i}: {e}"))?;
+        in_episode += 1;
+    }
+    b.lp.base.inner.stop().ok();
+    let s = &b.lp.stats;
+    println!(
+        "kprl-bench loop: {ext} + {pol}, {w}x{h}, {steps} steps, L = {} ms, {}",
+        cfg.control.latency_ms,
+        if via_can { "via CAN" } else { "direct" }
+    );
+    print!("{}", s.table());
+    println!(
+        "overruns {} (skipped {}), commands {}, late issues (> 100 us) {}",
+        s.overruns, s.skipped, s.commands, s.late_issues
+    );
+    if let Some(p) = json_out {
+        let stages: serde_json::Map<String, serde_json::Value> = Stage::ALL
+            .iter()
+            .map(|st| (st.name().to_string(), json!(s.stage(*st))))
+            .collect();
+        let v = json!({
+            "extractor": ext, "policy": pol, "width": w, "height": h,
+            "steps": steps, "latency_ms": cfg.control.latency_ms, "via_can": via_can,
+            "stages": stages, "deadline_jitter": s.jitter(),
+            "overruns": s.overruns, "skipped": s.skipped, "commands": s.commands,
+            "late_issues": s.late_issues, "machine_before": load0, "machine_after": machine(),
+        });
+        let text = serde_json::to_string_pretty(&v)?;
+        if p == Path::new("-") {
+            println!("{text}");
+        } else {
+            std::fs::write(p, text + "\n").with_context(|| format!("writing {}", p.display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn write_f32(path: &Path, data: &[f32]) -> Result<()> {
+    let mut f =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+    f.write_all(&bytes)?;
+    Ok(())
+}
+
+fn onnx_one(
+    file: &Path,
+    iters: usize,
+    warmup: usize,
+    write: Option<&Path>,
+    json_out: bool,
+) -> Result<()> {
+    let mut m = RawModel::load(file)?;
+    if let Some(dir) = write {
+        let stem = file
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default();
+        let d = dir.join(stem);
+        std::fs::create_dir_all(&d)?;
+        for (name, _, data) in &m.inputs {
+            write_f32(&d.join(format!("{name}.bin")), data)?;
+        }
+        for (name, _, data) in m.run()? {
+            write_f32(&d.join(format!("out_{name}.bin")), &data)?;
+        }
+    }
+    let t = m.time(warmup, iters)?;
+    let (p50, p99) = (quantile(&t, 0.5), quantile(&t, 0.99));
+    if json_out {
+        let inputs: Vec<_> = m
+            .inputs
+            .iter()
+            .map(|(n, s, _)| json!({"name": n, "shape": s}))
+            .collect();
+        println!(
+            "{}",
+            json!({"file": file.display().to_string(), "runtime": "tract", "iters": iters,
+                   "p50_ns": p50, "p99_ns": p99, "min_ns": t[0], "inputs": inputs})
+        );
+    } else {
+        println!(
+            "{}: tract, {iters} runs: median {}, p99 {}, min {}",
+            file.display(),
+            fmt_ns(p50),
+            fmt_ns(p99),
+            fmt_ns(t[0])
+        );
+    }
+    Ok(())
+}
+
+fn profile(file: &Path, iters: usize, top: usize) -> Result<()> {
+    let mut m = RawModel::load(file)?;
+    let nodes = m.profile(iters)?;
+    let total: f64 = nodes.iter().map(|n| n.2).sum();
+    println!(
+        "{}: {} nodes, sum of per-node medians {}",
+        file.display(),
+        nodes.len(),
+        fmt_ns(total as u64)
+    );
+    let mut by_op: Vec<(String, f64, usize)> = Vec::new();
+    for (_, op, t) in &nodes {
+        match by_op.iter_mut().find(|(o, _, _)| o == op) {
+            Some(e) => {
+                e.1 += t;
+                e.2 += 1;
+            }
+            None => by_op.push((op.clone(), *t, 1)),
+        }
+    }
+    by_op.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("{:<28} {:>6} {:>10} {:>6}", "op", "nodes", "time", "share");
+    for (op, t, n) in &by_op {
+        println!(
+            "{op:<28} {n:>6} {:>10} {:>5.1}%",
+            fmt_ns(*t as u64),
+            100.0 * t / total
+        );
+    }
+    let mut sorted = nodes.clone();
+    sorted.sort_by(|a, b| b.2.total_cmp(&a.2));
+    println!("\nslowest nodes:");
+    for (name, op, t) in sorted.iter().take(top) {
+        println!(
+            "{:>10} {:>5.1}%  {op:<22} {name}",
+            fmt_ns(*t as u64),
+            100.0 * t / total
+        );
+    }
+    Ok(())
+}
