@@ -133,22 +133,25 @@ impl DriveBase for BenchBase {
 }
 
 /// The loop type of [`SimBench`].
-pub type BenchLoop =
-    ControlLoop<SimCamera, TimedBase<BenchBase>, BenchClock, Box<dyn Extractor>, Box<dyn Policy>>;
+pub type BenchLoop<K> =
+    ControlLoop<SimCamera, TimedBase<BenchBase>, K, Box<dyn Extractor>, Box<dyn Policy>>;
 
-/// The real control loop on the simulator, set up for benchmarking.
-pub struct SimBench {
-    pub lp: BenchLoop,
+/// The real control loop on the simulator, set up for benchmarking: with [`BenchClock`]
+/// (`kprl-bench loop`: real deadlines) or `SimClock` (criterion: work is timed by the bench,
+/// the deadline wait costs nothing).
+pub struct SimBench<K> {
+    pub lp: BenchLoop<K>,
     pub sim: SimBackend,
     pub episodes: Vec<Episode>,
     pub goal: Frame,
     next_episode: usize,
 }
 
-impl SimBench {
-    /// Builds the loop with the extractor and policy `cfg` names (see [`crate::wiring`]) on
-    /// the embedded default scene, `episodes` episodes sampled from `seed`.
+impl<K: Clock + Clone + Send + Sync + 'static> SimBench<K> {
+    /// Builds the loop with `extractor` and `policy` on the embedded default scene,
+    /// `episodes` episodes sampled from `seed`, on `clock`.
     pub fn new(
+        clock: K,
         cfg: &Config,
         extractor: Box<dyn Extractor>,
         policy: Box<dyn Policy>,
@@ -160,7 +163,6 @@ impl SimBench {
         let scene = Scene::default_scene();
         let eps = sample_episodes_in_scene(&scene, episodes.max(1), seed, 0)
             .context("sampling episodes in the embedded default scene")?;
-        let clock = BenchClock::new();
         let sim = SimBackend::with_clock(
             scene,
             SimConfig {
@@ -264,16 +266,21 @@ pub fn ensure_xfeat_sized(width: u32, height: u32) -> Result<(PathBuf, PathBuf)>
     let tmp = root
         .join(GENERATED_DIR)
         .join(format!(".build-{}", std::process::id()));
-    models::build_xfeat_files(&wheel, &tmp, &cfg, &opts)
+    let built = models::build_xfeat_files(&wheel, &tmp, &cfg, &opts)
         .with_context(|| format!("converting {}", wheel.display()))?;
+    anyhow::ensure!(built.len() == 2, "expected the f32 and int8 files");
     std::fs::create_dir_all(&dir)?;
-    for name in [
-        models::XFEAT_LICENSE_FILE,
-        models::XFEAT_INT8_ONNX_FILE,
-        models::XFEAT_ONNX_FILE,
+    // Built as xfeat_<W>x<H>{,_int8}.onnx; kept here under the default names.
+    for (from, to) in [
+        (
+            tmp.join(models::XFEAT_LICENSE_FILE),
+            dir.join(models::XFEAT_LICENSE_FILE),
+        ),
+        (built[1].onnx.clone(), int8_path.clone()),
+        (built[0].onnx.clone(), f32_path.clone()),
     ] {
-        std::fs::rename(tmp.join(name), dir.join(name))
-            .with_context(|| format!("moving {name} into {}", dir.display()))?;
+        std::fs::rename(&from, &to)
+            .with_context(|| format!("moving {} to {}", from.display(), to.display()))?;
     }
     let _ = std::fs::remove_dir_all(&tmp);
     Ok((f32_path, int8_path))
@@ -324,6 +331,11 @@ impl RawModel {
         })
     }
 
+    /// The fixed inputs as tract values (cheap: shared buffers).
+    pub fn inputs_tvalues(&self) -> TVec<TValue> {
+        self.tvalues.clone()
+    }
+
     /// One inference; returns the outputs as `(name, shape, data)`.
     pub fn run(&mut self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
         let res = self.state.run(self.tvalues.clone())?;
@@ -348,20 +360,27 @@ impl RawModel {
             .collect()
     }
 
-    /// Runs `iters` inferences after `warmup`; the sorted per-run times in nanoseconds.
-    pub fn time(&mut self, warmup: usize, iters: usize) -> Result<Vec<u64>> {
+    /// Runs `iters` inferences after `warmup`; the sorted per-run wall times and the sorted
+    /// per-run CPU times of this thread, in nanoseconds. On a shared machine a run longer than
+    /// a scheduler slice is often preempted: wall time then includes waiting for the CPU,
+    /// thread CPU time does not.
+    pub fn time(&mut self, warmup: usize, iters: usize) -> Result<(Vec<u64>, Vec<u64>)> {
         for _ in 0..warmup {
             self.state.run(self.tvalues.clone())?;
         }
         let mut t = Vec::with_capacity(iters);
+        let mut c = Vec::with_capacity(iters);
         for _ in 0..iters {
+            let c0 = thread_cpu_ns();
             let t0 = std::time::Instant::now();
             let r = self.state.run(self.tvalues.clone())?;
             t.push(t0.elapsed().as_nanos() as u64);
+            c.push(thread_cpu_ns().saturating_sub(c0));
             drop(std::hint::black_box(r));
         }
         t.sort_unstable();
-        Ok(t)
+        c.sort_unstable();
+        Ok((t, c))
     }
 
     /// Per-node profile: the median over `iters` runs of each node's eval time, in plan
@@ -416,6 +435,22 @@ pub fn fixed_input(name: &str, shape: &[usize]) -> Vec<f32> {
         ("h_in", _) => vec![0.0; n],
         _ => (0..n).map(|i| ((i as f32) * 0.37).sin()).collect(),
     }
+}
+
+/// CPU time consumed by the calling thread, nanoseconds (0 where unsupported).
+pub fn thread_cpu_ns() -> u64 {
+    #[cfg(target_os = "linux")]
+    {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: clock_gettime writes one timespec through a valid pointer.
+        if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } == 0 {
+            return ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64;
+        }
+    }
+    0
 }
 
 /// p-quantile of sorted `v` (nearest rank).

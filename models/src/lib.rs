@@ -212,6 +212,7 @@ pub fn calibrate_int8(
     Ok(xfeat::Int8Calib {
         act_max: conv_inputs.iter().map(|n| act_max[n]).collect(),
         source: source.to_string(),
+        quantise_activations: false,
     })
 }
 

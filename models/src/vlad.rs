@@ -164,20 +164,25 @@ pub fn add_vlad_head(
 ) -> String {
     let (k, d, n) = (p.k, p.dim, hc * wc);
     let eps = g.init_f32("eps", &[], &[1e-12]);
-    let l2 = |g: &mut GraphBuilder, x: &str, axis: i64| -> String {
-        let ss = g.node(
-            "ReduceSumSquare",
-            &[x],
-            vec![attr_ints("axes", &[axis]), attr_int("keepdims", 1)],
-            None,
-        );
+    // L2 normalisation along `axis` of a `[1, r, c]` tensor. The sum of squares is a MatMul
+    // with a ones vector, not ReduceSumSquare: tract's reductions over these axes cost 10-20 us
+    // each here, the MatMul a few (same sum, other summation order).
+    let l2 = |g: &mut GraphBuilder, x: &str, axis: usize, len: usize| -> String {
+        let sq = g.node("Mul", &[x, x], vec![], None);
+        let ss = if axis == 1 {
+            let ones = g.init_f32("ones_row", &[1, len], &vec![1.0; len]);
+            g.node("MatMul", &[&ones, &sq], vec![], None) // [1, 1, c]
+        } else {
+            let ones = g.init_f32("ones_col", &[len, 1], &vec![1.0; len]);
+            g.node("MatMul", &[&sq, &ones], vec![], None) // [1, r, 1]
+        };
         let nrm = g.node("Sqrt", &[&ss], vec![], None);
         let den = g.node("Add", &[&nrm, &eps], vec![], None);
         g.node("Div", &[x, &den], vec![], None)
     };
     let s1 = g.init_i64("shape", &[1, d as i64, n as i64]);
     let x = g.node("Reshape", &[feats, &s1], vec![], None);
-    let x = l2(g, &x, 1); // per-cell L2 norm, [1, d, n]
+    let x = l2(g, &x, 1, d); // per-cell L2 norm, [1, d, n]
     let xt = g.node(
         "Transpose",
         &[&x],
@@ -198,7 +203,7 @@ pub fn add_vlad_head(
     let bn = g.init_f32("vlad_b", &[k], &b);
     let logits = g.node("MatMul", &[&xt, &wn], vec![], None);
     let logits = g.node("Add", &[&logits, &bn], vec![], None); // [1, n, k]
-    let a = g.node("Softmax", &[&logits], vec![attr_int("axis", -1)], None);
+    let a = softmax_last(g, &logits, k, max_logit(p));
     let at = g.node(
         "Transpose",
         &[&a],
@@ -211,18 +216,51 @@ pub fn add_vlad_head(
     let cn = g.init_f32("centroids", &[k, d], &p.centroids);
     let mc = g.node("Mul", &[&mass, &cn], vec![], None); // [1, k, d]
     let v = g.node("Sub", &[&v1, &mc], vec![], None);
-    let v = l2(g, &v, 2); // intra-normalisation
+    let v = l2(g, &v, 2, d); // intra-normalisation
     let s2 = g.init_i64("shape", &[1, (k * d) as i64]);
     let flat = g.node("Reshape", &[&v, &s2], vec![], None);
-    let ss = g.node(
-        "ReduceSumSquare",
-        &[&flat],
-        vec![attr_ints("axes", &[1]), attr_int("keepdims", 1)],
-        None,
-    );
+    let sq = g.node("Mul", &[&flat, &flat], vec![], None);
+    let ones = g.init_f32("ones_col", &[k * d, 1], &vec![1.0; k * d]);
+    let ss = g.node("MatMul", &[&sq, &ones], vec![], None); // [1, 1]
     let nrm = g.node("Sqrt", &[&ss], vec![], None);
     let den = g.node("Add", &[&nrm, &eps], vec![], None);
     g.node("Div", &[&flat, &den], vec![], Some(output))
+}
+
+/// Largest soft-assignment logit `2 alpha x . c_k - alpha |c_k|^2` possible for `|x| <= 1`
+/// (the per-cell L2-normalised descriptor): `max_k alpha (2 |c_k| - |c_k|^2)`.
+pub fn max_logit(p: &VladParams) -> f32 {
+    (0..p.k)
+        .map(|j| {
+            let c = &p.centroids[j * p.dim..(j + 1) * p.dim];
+            let n = c.iter().map(|v| v * v).sum::<f32>().sqrt();
+            p.alpha * (2.0 * n - n * n)
+        })
+        .fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// Lower clamp of the logits before `Exp` in [`softmax_last`]. It changes only logits below
+/// -80, whose weight next to any row maximum above -60 is below e^-20 relative (under f32
+/// rounding of the sum), and keeps a row of only very negative logits finite (no 0 / 0).
+const SOFTMAX_FLOOR: f32 = -80.0;
+
+/// Softmax over the last axis (`k` wide) of `[1, n, k]` `x`.
+///
+/// tract's `Softmax` (and a ReduceMax / ReduceSum form) over a 32-wide last axis costs
+/// ~100-130 us here; when the logits are bounded above by `bound <= 80` (so `e^x` cannot
+/// overflow, also summed over k <= 2^16) it is written without the max subtraction, as
+/// `e = Exp(Max(x, -80))`, `e / (e @ ones[k, 1])` (~15 us; equal up to rounding, since
+/// softmax is shift invariant). Otherwise the ONNX `Softmax` is kept.
+pub fn softmax_last(g: &mut GraphBuilder, x: &str, k: usize, bound: f32) -> String {
+    if !(bound.is_finite() && bound <= 80.0 && k <= 1 << 16) {
+        return g.node("Softmax", &[x], vec![attr_int("axis", -1)], None);
+    }
+    let lo = g.init_f32("softmax_floor", &[], &[SOFTMAX_FLOOR]);
+    let xc = g.node("Max", &[x, &lo], vec![], None);
+    let e = g.node("Exp", &[&xc], vec![], None);
+    let ones = g.init_f32("ones_col", &[k, 1], &vec![1.0; k]);
+    let s = g.node("MatMul", &[&e, &ones], vec![], None); // [1, n, 1]
+    g.node("Div", &[&e, &s], vec![], None)
 }
 
 #[cfg(test)]

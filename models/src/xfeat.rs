@@ -25,7 +25,12 @@ use crate::ModelsError;
 /// BatchNorm / InstanceNorm epsilon of the PyTorch modules.
 const EPS: f32 = 1e-5;
 /// Version of this converter's graph layout, stored in the metadata.
-pub const XFEAT_ONNX_VERSION: &str = "xfeat-onnx/1";
+///
+/// - `xfeat-onnx/1`: first layout.
+/// - `xfeat-onnx/2` (issue 8): VLAD head without tract's slow ops (softmax and L2 sums as
+///   Exp / MatMul-with-ones, see [`crate::vlad::softmax_last`]); int8 variant weight-only
+///   by default (see [`Int8Calib::quantise_activations`]). Same outputs up to rounding.
+pub const XFEAT_ONNX_VERSION: &str = "xfeat-onnx/2";
 /// Metadata key describing the global head.
 pub const META_GLOBAL: &str = "kprl.global";
 
@@ -98,6 +103,13 @@ pub struct Int8Calib {
     pub act_max: Vec<f32>,
     /// What the ranges were measured on (stored in the metadata).
     pub source: String,
+    /// Also quantise conv inputs (QuantizeLinear + DequantizeLinear before every conv, with
+    /// the `act_max` ranges). Off by default: tract on x86 runs QDQ convs in f32 plus the
+    /// quantise passes (1.2-1.3x slower than f32, measured with `kprl-bench profile`), and a
+    /// QOperator (QLinearConv) form was 3-5x slower, so the fastest int8 form in tract is
+    /// int8 weights (per output channel) with f32 activations: tract folds the weight
+    /// DequantizeLinear at load and runs at f32 speed, and the file is ~4x smaller.
+    pub quantise_activations: bool,
 }
 
 /// Metadata key describing the quantisation.
@@ -117,14 +129,17 @@ impl Net<'_> {
         self.conv_inputs.push(x.to_string());
         let (xin, wn) = match self.int8 {
             Some(q) => {
-                // Activations: int8 symmetric per tensor, QuantizeLinear + DequantizeLinear.
-                let amax = q.act_max.get(index).copied().unwrap_or(0.0).max(1e-6);
-                let sn = self.g.init_f32("act_scale", &[], &[amax / 127.0]);
-                let zp = self.g.init_i8("act_zp", &[], &[0]);
-                let xq = self.g.node("QuantizeLinear", &[x, &sn, &zp], vec![], None);
-                let xd = self
-                    .g
-                    .node("DequantizeLinear", &[&xq, &sn, &zp], vec![], None);
+                let xd = if q.quantise_activations {
+                    // Activations: int8 symmetric per tensor, QuantizeLinear + DequantizeLinear.
+                    let amax = q.act_max.get(index).copied().unwrap_or(0.0).max(1e-6);
+                    let sn = self.g.init_f32("act_scale", &[], &[amax / 127.0]);
+                    let zp = self.g.init_i8("act_zp", &[], &[0]);
+                    let xq = self.g.node("QuantizeLinear", &[x, &sn, &zp], vec![], None);
+                    self.g
+                        .node("DequantizeLinear", &[&xq, &sn, &zp], vec![], None)
+                } else {
+                    x.to_string()
+                };
                 // Weights: int8 symmetric per output channel.
                 let cout = w.0[0];
                 let per = w.1.len() / cout;
@@ -409,11 +424,22 @@ pub(crate) fn build_graph(
         metadata.push((
             META_QUANT.to_string(),
             format!(
-                "int8 QDQ: {} convs with int8 symmetric per-channel weights and int8 symmetric \
-                 per-tensor activations (max calibration: {}); the output convs of feats and \
-                 keypoints, resizes and the global head in f32",
+                "{}: {} convs with int8 symmetric per-channel weights{}; the output convs of \
+                 feats and keypoints, resizes and the global head in f32",
+                if q.quantise_activations {
+                    "int8 QDQ"
+                } else {
+                    "int8 weight-only (W8A32)"
+                },
                 n.conv_inputs.len(),
-                q.source
+                if q.quantise_activations {
+                    format!(
+                        " and int8 symmetric per-tensor activations (max calibration: {})",
+                        q.source
+                    )
+                } else {
+                    " and f32 activations (tract's fastest int8 form on x86)".to_string()
+                }
             ),
         ));
         if let Some((_, name)) = metadata.iter_mut().find(|(k, _)| k == contract::META_NAME) {

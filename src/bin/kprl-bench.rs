@@ -64,6 +64,13 @@ enum Cmd {
         /// Also write the figures as JSON to this file ("-" for stdout).
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Run the loop thread SCHED_FIFO at this priority (as kprl-run --rt-priority): on a
+        /// shared machine the figures then show the loop's own cost, not other processes'.
+        #[arg(long, value_name = "1..99")]
+        rt_priority: Option<i64>,
+        /// Pin the loop thread to this CPU.
+        #[arg(long)]
+        cpu: Option<i64>,
     },
     /// Times raw tract inference of ONNX files on fixed inputs (no pre/post-processing).
     Onnx {
@@ -111,7 +118,21 @@ fn try_main() -> Result<()> {
             direct,
             seed,
             json,
+            rt_priority,
+            cpu,
         } => {
+            let req = kprl::rt::RtRequest {
+                priority: rt_priority,
+                cpu,
+                mlock: false,
+            };
+            let mut rt_notes = Vec::new();
+            if !req.is_empty() {
+                for r in req.apply()? {
+                    eprintln!("kprl-bench: {r}");
+                    rt_notes.push(r.to_string());
+                }
+            }
             let mut cfg = match &config {
                 Some(p) => {
                     Config::from_file(p).with_context(|| format!("loading {}", p.display()))?
@@ -144,7 +165,15 @@ fn try_main() -> Result<()> {
                 cfg.control.spin_us > 0,
                 "control.spin_us must be > 0 for kprl-bench (it tells deadline waits from motion polls)"
             );
-            run_loop(&cfg, steps, warmup, !direct, seed, json.as_deref())
+            run_loop(
+                &cfg,
+                steps,
+                warmup,
+                !direct,
+                seed,
+                json.as_deref(),
+                &rt_notes,
+            )
         }
         Cmd::Onnx {
             files,
@@ -196,12 +225,21 @@ fn run_loop(
     via_can: bool,
     seed: u64,
     json_out: Option<&Path>,
+    rt_notes: &[String],
 ) -> Result<()> {
     let extractor = kprl::wiring::build_extractor(cfg)?;
     let policy = kprl::wiring::build_policy(cfg, extractor.global_dim())?;
     let (ext, pol) = (extractor.name().to_string(), policy.name().to_string());
     let (w, h) = extractor.input_size();
-    let mut b = SimBench::new(cfg, extractor, policy, via_can, 8, seed)?;
+    let mut b = SimBench::new(
+        kprl::bench::BenchClock::new(),
+        cfg,
+        extractor,
+        policy,
+        via_can,
+        8,
+        seed,
+    )?;
     let max_steps = cfg.control.max_steps.max(1) as u32;
     let load0 = machine();
     eprintln!(
@@ -250,6 +288,7 @@ fn run_loop(
             "stages": stages, "deadline_jitter": s.jitter(),
             "overruns": s.overruns, "skipped": s.skipped, "commands": s.commands,
             "late_issues": s.late_issues, "machine_before": load0, "machine_after": machine(),
+            "rt": rt_notes,
         });
         let text = serde_json::to_string_pretty(&v)?;
         if p == Path::new("-") {
@@ -291,8 +330,9 @@ fn onnx_one(
             write_f32(&d.join(format!("out_{name}.bin")), &data)?;
         }
     }
-    let t = m.time(warmup, iters)?;
+    let (t, cpu) = m.time(warmup, iters)?;
     let (p50, p99) = (quantile(&t, 0.5), quantile(&t, 0.99));
+    let cpu50 = quantile(&cpu, 0.5);
     if json_out {
         let inputs: Vec<_> = m
             .inputs
@@ -302,15 +342,17 @@ fn onnx_one(
         println!(
             "{}",
             json!({"file": file.display().to_string(), "runtime": "tract", "iters": iters,
-                   "p50_ns": p50, "p99_ns": p99, "min_ns": t[0], "inputs": inputs})
+                   "p50_ns": p50, "p99_ns": p99, "min_ns": t[0], "cpu_p50_ns": cpu50,
+                   "inputs": inputs})
         );
     } else {
         println!(
-            "{}: tract, {iters} runs: median {}, p99 {}, min {}",
+            "{}: tract, {iters} runs: median {}, p99 {}, min {}; thread CPU time median {}",
             file.display(),
             fmt_ns(p50),
             fmt_ns(p99),
-            fmt_ns(t[0])
+            fmt_ns(t[0]),
+            fmt_ns(cpu50)
         );
     }
     Ok(())
