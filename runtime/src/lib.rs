@@ -24,6 +24,7 @@ pub mod perception;
 pub mod placeholder;
 pub mod policy;
 pub mod policy_arch;
+pub mod simd;
 pub mod stats;
 
 pub use hal::{Camera, Clock, DriveBase, HalError};

@@ -692,6 +692,9 @@ impl Extractor for OnnxExtractor {
             .state
             .run(tvec![input.into()])
             .map_err(|_| PerceptionError::Inference("tract run failed"))?;
+        // Post-processing is SSE code; after tract's AVX kernels it ran ~20x slower without
+        // this (see crate::simd). Changes no value.
+        crate::simd::clear_upper_state();
         let get = |slot: usize| -> Result<&[f32], PerceptionError> {
             let ix = self.outputs[slot].ok_or(PerceptionError::BadOutput("missing output"))?;
             res[ix]

@@ -325,6 +325,8 @@ impl Policy for OnnxPolicy {
             .plan
             .run(feed)
             .map_err(|_| PolicyError::Inference("tract run failed"))?;
+        // The loop's next stages are SSE code: see crate::simd.
+        crate::simd::clear_upper_state();
         let get = |slot: usize| -> Result<&[f32], PolicyError> {
             res[self.outputs[slot]]
                 .try_as_plain_ram()

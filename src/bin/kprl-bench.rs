@@ -87,6 +87,13 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Splits `OnnxExtractor::extract` (thread CPU time, median): the whole call, the graph
+    /// alone on the same input, and post-processing alone.
+    Extract {
+        file: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        iters: usize,
+    },
     /// tract time per node (median over --iters runs) and per op kind.
     Profile {
         file: PathBuf,
@@ -188,6 +195,7 @@ fn try_main() -> Result<()> {
             Ok(())
         }
         Cmd::Profile { file, iters, top } => profile(&file, iters, top),
+        Cmd::Extract { file, iters } => extract_split(&file, iters),
     }
 }
 
@@ -353,6 +361,41 @@ fn onnx_one(
             fmt_ns(p99),
             fmt_ns(t[0]),
             fmt_ns(cpu50)
+        );
+    }
+    Ok(())
+}
+
+fn extract_split(file: &Path, iters: usize) -> Result<()> {
+    use kprl::bench::thread_cpu_ns;
+    use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
+    use runtime::perception::Extractor as _;
+    let mut ex = OnnxExtractor::load(file, &OnnxExtractorConfig::default())?;
+    let (w, h) = ex.input_size();
+    let frame = kprl::bench::checker_frame(w, h);
+    let mut out = runtime::features::Features::boxed(w, h, ex.desc_dim());
+    let mut raw = RawModel::load(file)?;
+    let med = |f: &mut dyn FnMut()| -> u64 {
+        for _ in 0..20 {
+            f();
+        }
+        let mut v: Vec<u64> = (0..iters)
+            .map(|_| {
+                let c0 = thread_cpu_ns();
+                f();
+                thread_cpu_ns() - c0
+            })
+            .collect();
+        v.sort_unstable();
+        quantile(&v, 0.5)
+    };
+    for round in 0..4 {
+        let e = med(&mut || ex.extract(&frame, &mut out).unwrap());
+        let g = med(&mut || drop(raw.state.run(raw.inputs_tvalues()).unwrap()));
+        println!(
+            "round {round}: extract() {} CPU, graph alone {} CPU (thread CPU time medians)",
+            fmt_ns(e),
+            fmt_ns(g)
         );
     }
     Ok(())
