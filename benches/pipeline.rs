@@ -16,13 +16,18 @@
 //!   deadline wait costs nothing.
 //!
 //! The generated XFeat files are built on first use (256x256 under models/generated/256x256).
+//!
+//! Measured in CPU time of the benchmark thread (`CLOCK_THREAD_CPUTIME_ID`), not wall time:
+//! this machine is shared, and a run longer than a scheduler slice is often preempted, which
+//! wall time would count. Criterion prints the values with time units.
 
 use std::hint::black_box;
 use std::time::Duration;
 
+use criterion::measurement::{Measurement, ValueFormatter, WallTime};
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use drivers::camera::convert::{crop_resize_rgb, mjpeg_to_rgb, yuyv_to_rgb};
-use kprl::bench::{ensure_xfeat_sized, RawModel, SimBench};
+use kprl::bench::{ensure_xfeat_sized, thread_cpu_ns, RawModel, SimBench};
 use kprl::wiring::{POLICY_DIR, POLICY_F32_FILE, POLICY_INT8_FILE};
 use kprl::xfeat_files::repo_root;
 use runtime::clock::SimClock;
@@ -35,13 +40,41 @@ use runtime::onnx_policy::OnnxPolicy;
 use runtime::perception::Extractor;
 use runtime::policy::{Policy, PolicyInput, PolicyOutput};
 
+/// CPU time of the calling thread, in nanoseconds.
+struct ThreadCpu;
+
+static WALL: WallTime = WallTime;
+
+impl Measurement for ThreadCpu {
+    type Intermediate = u64;
+    type Value = u64;
+    fn start(&self) -> u64 {
+        thread_cpu_ns()
+    }
+    fn end(&self, i: u64) -> u64 {
+        thread_cpu_ns().saturating_sub(i)
+    }
+    fn add(&self, a: &u64, b: &u64) -> u64 {
+        a + b
+    }
+    fn zero(&self) -> u64 {
+        0
+    }
+    fn to_f64(&self, v: &u64) -> f64 {
+        *v as f64
+    }
+    fn formatter(&self) -> &dyn ValueFormatter {
+        // Nanoseconds, as wall time: the same units and scaling.
+        WALL.formatter()
+    }
+}
+
+type Crit = Criterion<ThreadCpu>;
+
 const SIZES: [(u32, u32); 2] = [(160, 120), (256, 256)];
 const CAM: (u32, u32) = (640, 480);
 
-fn quick<'a>(
-    c: &'a mut Criterion,
-    name: &str,
-) -> criterion::BenchmarkGroup<'a, criterion::measurement::WallTime> {
+fn quick<'a>(c: &'a mut Crit, name: &str) -> criterion::BenchmarkGroup<'a, ThreadCpu> {
     let mut g = c.benchmark_group(name);
     g.sample_size(30)
         .warm_up_time(Duration::from_millis(800))
@@ -82,7 +115,7 @@ fn rgb_to_yuyv(rgb: &[u8]) -> Vec<u8> {
     out
 }
 
-fn bench_convert(c: &mut Criterion) {
+fn bench_convert(c: &mut Crit) {
     let rgb = camera_rgb();
     let yuyv = rgb_to_yuyv(&rgb);
     let mut jpeg = Vec::new();
@@ -119,14 +152,18 @@ fn bench_convert(c: &mut Criterion) {
     g.finish();
 }
 
-fn bench_extractor(c: &mut Criterion) {
+fn bench_extractor(c: &mut Crit) {
     let mut g = quick(c, "extractor");
     for (w, h) in SIZES {
         let (f32_file, int8_file) = ensure_xfeat_sized(w, h).expect("generated XFeat files");
         for (kind, file) in [("f32", &f32_file), ("int8", &int8_file)] {
             let mut m = RawModel::load(file).expect("loading the extractor");
             g.bench_function(format!("graph_{kind}_{w}x{h}"), |b| {
-                b.iter(|| black_box(m.state.run(m.inputs_tvalues()).unwrap()))
+                b.iter(|| {
+                    let r = m.state.run(m.inputs_tvalues()).unwrap();
+                    runtime::simd::clear_upper_state(); // as the runtime does
+                    black_box(r)
+                })
             });
         }
         let mut ex = OnnxExtractor::load(&f32_file, &OnnxExtractorConfig::default()).unwrap();
@@ -139,7 +176,7 @@ fn bench_extractor(c: &mut Criterion) {
     g.finish();
 }
 
-fn bench_postprocess(c: &mut Criterion) {
+fn bench_postprocess(c: &mut Crit) {
     let mut g = quick(c, "postprocess");
     for (w, h) in SIZES {
         // On this graph's real outputs for the test image.
@@ -175,7 +212,7 @@ fn warmed_sim(w: u32, h: u32, policy: &str) -> SimBench<SimClock> {
     b
 }
 
-fn bench_match_policy(c: &mut Criterion) {
+fn bench_match_policy(c: &mut Crit) {
     let b = warmed_sim(160, 120, "keypointrl");
     let (obs, goal) = (b.lp.observation(), b.lp.goal_features());
     let code = DescriptorCode::default_for(obs.desc_dim);
@@ -215,7 +252,7 @@ fn bench_match_policy(c: &mut Criterion) {
     g.finish();
 }
 
-fn bench_step(c: &mut Criterion) {
+fn bench_step(c: &mut Crit) {
     let mut g = quick(c, "step");
     for (w, h) in SIZES {
         let mut b = warmed_sim(w, h, "keypointrl");
@@ -223,20 +260,20 @@ fn bench_step(c: &mut Criterion) {
         let mut k = 5u32;
         g.bench_function(format!("capture_to_can_{w}x{h}"), |bn| {
             bn.iter_custom(|iters| {
-                let mut total = Duration::ZERO;
+                let mut total = 0u64;
                 for _ in 0..iters {
                     if k >= max_steps || b.sim.episode_done() {
                         b.next_episode().unwrap();
                         k = 0;
                     }
                     b.lp.base.last_execute_done = None;
-                    let t0 = std::time::Instant::now();
+                    let t0 = thread_cpu_ns();
                     b.lp.step(k, &mut NeverArrive).unwrap();
-                    let end =
-                        b.lp.base
-                            .last_execute_done
-                            .unwrap_or_else(std::time::Instant::now);
-                    total += end - t0;
+                    let end = match b.lp.base.last_execute_done {
+                        Some(_) => b.lp.base.last_execute_cpu_ns,
+                        None => thread_cpu_ns(),
+                    };
+                    total += end.saturating_sub(t0);
                     k += 1;
                 }
                 total
@@ -246,7 +283,7 @@ fn bench_step(c: &mut Criterion) {
     g.finish();
 }
 
-fn bench_alloc_free_input(c: &mut Criterion) {
+fn bench_alloc_free_input(c: &mut Crit) {
     // The luma conversion alone (part of extract(), listed for the stage table).
     let mut g = quick(c, "convert");
     for (w, h) in SIZES {
@@ -263,8 +300,9 @@ fn bench_alloc_free_input(c: &mut Criterion) {
 }
 
 criterion_group!(
-    benches,
-    bench_convert,
+    name = benches;
+    config = Criterion::default().with_measurement(ThreadCpu);
+    targets = bench_convert,
     bench_alloc_free_input,
     bench_extractor,
     bench_postprocess,

@@ -71,12 +71,15 @@ impl Clock for BenchClock {
 pub struct TimedBase<D> {
     pub inner: D,
     pub last_execute_done: Option<std::time::Instant>,
+    /// [`thread_cpu_ns`] when the last `execute` returned.
+    pub last_execute_cpu_ns: u64,
 }
 
 impl<D: DriveBase> DriveBase for TimedBase<D> {
     fn execute(&mut self, action: Action) -> Result<(), HalError> {
         let r = self.inner.execute(action);
         self.last_execute_done = Some(std::time::Instant::now());
+        self.last_execute_cpu_ns = thread_cpu_ns();
         r
     }
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
@@ -188,6 +191,7 @@ impl<K: Clock + Clone + Send + Sync + 'static> SimBench<K> {
             TimedBase {
                 inner: base,
                 last_execute_done: None,
+                last_execute_cpu_ns: 0,
             },
             clock,
             extractor,
@@ -290,9 +294,12 @@ pub fn ensure_xfeat_sized(width: u32, height: u32) -> Result<(PathBuf, PathBuf)>
 /// `into_optimized`, one [`SimpleState`] kept), with fixed inputs.
 pub struct RawModel {
     pub state: TypedSimpleState,
-    pub inputs: Vec<(String, Vec<usize>, Vec<f32>)>,
+    pub inputs: Vec<NamedTensor>,
     tvalues: TVec<TValue>,
 }
+
+/// A named f32 tensor: `(name, shape, data)`.
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
 
 /// Per-node time of a profile: `(node name, op name, median ns per run)`.
 pub type NodeTime = (String, String, f64);
@@ -337,8 +344,9 @@ impl RawModel {
     }
 
     /// One inference; returns the outputs as `(name, shape, data)`.
-    pub fn run(&mut self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+    pub fn run(&mut self) -> Result<Vec<NamedTensor>> {
         let res = self.state.run(self.tvalues.clone())?;
+        runtime::simd::clear_upper_state();
         let model = self.state.model();
         let outs = model.output_outlets()?;
         let names: Vec<String> = outs
@@ -367,6 +375,7 @@ impl RawModel {
     pub fn time(&mut self, warmup: usize, iters: usize) -> Result<(Vec<u64>, Vec<u64>)> {
         for _ in 0..warmup {
             self.state.run(self.tvalues.clone())?;
+            runtime::simd::clear_upper_state();
         }
         let mut t = Vec::with_capacity(iters);
         let mut c = Vec::with_capacity(iters);
@@ -374,6 +383,7 @@ impl RawModel {
             let c0 = thread_cpu_ns();
             let t0 = std::time::Instant::now();
             let r = self.state.run(self.tvalues.clone())?;
+            runtime::simd::clear_upper_state();
             t.push(t0.elapsed().as_nanos() as u64);
             c.push(thread_cpu_ns().saturating_sub(c0));
             drop(std::hint::black_box(r));
