@@ -190,6 +190,9 @@ fn run_share(
             n_first: None,
             n_last: 0,
         };
+        // The episode's id, not this thread's count, picks its sampling stream (same actions
+        // whatever --threads is).
+        lp.set_next_episode_index(ep.id);
         let report = lp
             .run_episode(&goal, &mut judge)
             .with_context(|| format!("episode {} (scene {})", ep.id, ep.scene_seed))?;

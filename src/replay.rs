@@ -157,6 +157,7 @@ pub fn replay<E: Extractor, P: Policy>(
             recorded_steps: ep.steps.len(),
             ..Default::default()
         };
+        lp.set_next_episode_index(ep.index as u64);
         lp.begin_episode(&ep.goal)?;
         for (expected, s) in ep.steps.iter().enumerate() {
             let expected = expected as u32;
@@ -174,7 +175,7 @@ pub fn replay<E: Extractor, P: Policy>(
             }
             lp.step(expected, &mut NeverArrive)?;
             let r = lp.last_step();
-            let action = r.output.greedy_action().name();
+            let action = r.chosen.unwrap_or_else(|| r.output.greedy_action()).name();
             let same_logits = r
                 .output
                 .logits

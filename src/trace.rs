@@ -76,7 +76,9 @@ impl ArrivalCheck for TracedArrival<'_> {
         d.write(&r.output.value.to_bits().to_le_bytes());
         let arrived = self.inner.arrived(r);
         if !arrived {
-            self.actions.push(action_letter(r.output.greedy_action()));
+            self.actions.push(action_letter(
+                r.chosen.unwrap_or_else(|| r.output.greedy_action()),
+            ));
         }
         arrived
     }

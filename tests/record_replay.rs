@@ -253,6 +253,65 @@ fn replay_with_other_settings_reports_the_divergence_with_exit_5() {
     assert!(text(&o.stdout).contains("DIVERGED"), "{}", text(&o.stdout));
 }
 
+/// Sampled actions (`control.action_selection = "sample"`): the recording holds the sampled
+/// actions and the recorded config, and a replay draws the same ones; a replay with another
+/// seed draws other actions and reports it.
+#[test]
+fn replay_of_a_sampled_run_draws_the_same_actions() {
+    let dir = tmp_dir();
+    let path = dir.join("sampled.mcap");
+    let cfg = dir.join("sample.toml");
+    std::fs::write(
+        &cfg,
+        "[control]\naction_selection = \"sample\"\naction_seed = 11\n",
+    )
+    .unwrap();
+    let o = kprl_run(&[
+        "--backend",
+        "sim",
+        "--episodes",
+        "2",
+        "--max-steps",
+        "40",
+        "--seed",
+        "3",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--record",
+        path.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let json = dir.join("sampled-replay.json");
+    let o = kprl_run(&[
+        "--backend",
+        "replay",
+        "--input",
+        path.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "replay: {}", text(&o.stderr));
+    let rep: Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert!(rep["compared"].as_u64().unwrap() >= 40, "{rep}");
+    assert_eq!(rep["action_mismatches"], 0, "{rep}");
+    // Another seed: other draws, reported as a divergence.
+    let other = dir.join("sample-other.toml");
+    std::fs::write(
+        &other,
+        "[control]\naction_selection = \"sample\"\naction_seed = 12\n",
+    )
+    .unwrap();
+    let o = kprl_run(&[
+        "--backend",
+        "replay",
+        "--input",
+        path.to_str().unwrap(),
+        "--config",
+        other.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(5), "{}", text(&o.stderr));
+}
+
 #[test]
 fn replay_of_a_missing_or_corrupt_file_names_it_and_exits_2() {
     let missing = tmp_dir().join("does-not-exist.mcap");

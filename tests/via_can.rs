@@ -36,6 +36,7 @@ fn cfg() -> LoopConfig {
         max_steps: 500,
         motion_poll: Duration::from_millis(10),
         match_ratio: 0.8,
+        ..LoopConfig::default()
     }
 }
 

@@ -723,7 +723,12 @@ impl WriterState {
             episode: ep,
             step,
             t0_ns: t,
-            action: out.greedy_action().name().into(),
+            action: s
+                .record
+                .chosen
+                .unwrap_or_else(|| out.greedy_action())
+                .name()
+                .into(),
             logits: out.logits,
             value: out.value,
             n_match: s.record.n_match,

@@ -19,6 +19,17 @@ pub enum OverrunPolicy {
     Skip,
 }
 
+/// How the loop turns the policy's logits into the action it executes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionSelection {
+    /// Argmax of the logits (deterministic; ties to the lower action index).
+    Greedy,
+    /// Sample from softmax(logits) with a seeded generator (`control.action_seed`, reseeded
+    /// per episode), as the policy acted during training; reproducible run to run.
+    Sample,
+}
+
 /// ODrive CAN Simple firmware generation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum OdriveProtocol {
@@ -121,6 +132,9 @@ pub struct ControlConfig {
     pub match_ratio: f64,
     /// Self-decided arrival (no oracle on a robot): stop when this many keypoints match.
     pub arrival_min_matches: i64,
+    pub action_selection: ActionSelection,
+    /// Seed of `action_selection = "sample"` (episode k uses a stream derived from seed, k).
+    pub action_seed: i64,
 }
 
 impl Default for RobotConfig {
@@ -183,6 +197,8 @@ impl Default for ControlConfig {
             motion_poll_ms: 5.0,
             match_ratio: 0.8,
             arrival_min_matches: 15,
+            action_selection: ActionSelection::Greedy,
+            action_seed: 0,
         }
     }
 }
@@ -368,6 +384,14 @@ impl Config {
             crate::features::MAX_KEYPOINTS as i64,
             "",
         );
+        range_i(
+            &mut p,
+            "control.action_seed",
+            l.action_seed,
+            0,
+            i64::MAX,
+            "",
+        );
         if p.is_empty() {
             Ok(())
         } else {
@@ -408,6 +432,29 @@ fn range_i(p: &mut Vec<String>, key: &str, v: i64, lo: i64, hi: i64, unit: &str)
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn action_selection_parses_and_defaults_to_greedy() {
+        assert_eq!(
+            Config::default().control.action_selection,
+            ActionSelection::Greedy
+        );
+        let c = Config::from_toml_str(
+            "[control]\naction_selection = \"sample\"\naction_seed = 42\n",
+            "x",
+        )
+        .unwrap();
+        assert_eq!(c.control.action_selection, ActionSelection::Sample);
+        assert_eq!(c.control.action_seed, 42);
+        let msg = Config::from_toml_str("[control]\naction_selection = \"random\"\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("action_selection"), "{msg}");
+        let msg = Config::from_toml_str("[control]\naction_seed = -1\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("control.action_seed"), "{msg}");
+    }
+
     use super::*;
 
     #[test]

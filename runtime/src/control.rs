@@ -12,7 +12,7 @@
 //!   (Ctrl-C) ends the episode with [`DriveBase::stop`] called before the error is returned.
 //! - Only the loop talks to the drive base.
 
-use crate::config::{Config, OverrunPolicy};
+use crate::config::{ActionSelection, Config, OverrunPolicy};
 use crate::features::{
     fusion_weight, match_features, DescriptorCode, Features, MatchSet, MAX_KEYPOINTS,
 };
@@ -37,6 +37,8 @@ pub struct LoopConfig {
     /// Poll period while waiting for a motion to finish.
     pub motion_poll: Duration,
     pub match_ratio: f32,
+    pub action_selection: ActionSelection,
+    pub action_seed: u64,
 }
 
 impl LoopConfig {
@@ -49,6 +51,8 @@ impl LoopConfig {
             max_steps: c.max_steps as u32,
             motion_poll: Duration::from_secs_f64(c.motion_poll_ms / 1e3),
             match_ratio: c.match_ratio as f32,
+            action_selection: c.action_selection,
+            action_seed: c.action_seed as u64,
         }
     }
 }
@@ -57,6 +61,29 @@ impl Default for LoopConfig {
     fn default() -> Self {
         Self::from_config(&Config::default())
     }
+}
+
+/// SplitMix64 step: a small, well-mixed generator that needs no allocation or crate.
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Draws an action from softmax(`logits`) with the uniform number derived from `bits`.
+fn sample_action(logits: &[f32; Action::COUNT], bits: u64) -> Action {
+    let mx = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e = logits.map(|l| ((l - mx) as f64).exp());
+    let u = (bits >> 11) as f64 / (1u64 << 53) as f64 * e.iter().sum::<f64>();
+    let mut acc = 0.0;
+    for (i, p) in e.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return Action::ALL[i];
+        }
+    }
+    Action::ALL[Action::COUNT - 1]
 }
 
 /// Why an episode ended with a fault. The base has been stopped when this is returned.
@@ -96,6 +123,10 @@ pub struct StepRecord {
     pub n_match: usize,
     pub w_global: f32,
     pub output: PolicyOutput,
+    /// The action the loop chose from `output` (greedy or sampled, per
+    /// `control.action_selection`); `None` only in records not made by the loop.
+    pub chosen: Option<Action>,
+    /// The command issued to the base (`None`: skipped or arrived).
     pub action: Option<Action>,
     /// This step's stage durations in nanoseconds, indexed by [`Stage`] as `Stage::X as
     /// usize` (command is 0 when no command was issued).
@@ -196,6 +227,10 @@ pub struct ControlLoop<C, D, K, E, P> {
     goal: Box<Features>,
     matches: Box<MatchSet>,
     last: StepRecord,
+    /// Episodes begun so far (derives each episode's sampling stream).
+    episodes_begun: u64,
+    /// State of the action sampler (`action_selection = "sample"`).
+    sampler: u64,
 }
 
 impl<C, D, K, E, P> ControlLoop<C, D, K, E, P>
@@ -235,6 +270,8 @@ where
             goal: Features::boxed(w, h, d),
             matches: Box::default(),
             last: StepRecord::default(),
+            episodes_begun: 0,
+            sampler: 0,
             camera,
             base,
             clock,
@@ -276,11 +313,20 @@ where
     }
 
     /// Extracts the goal image's features (once per episode) and resets the policy state.
+    /// Episode `k` of a run (counted by the loop) draws from its own sampling stream
+    /// derived from (`action_seed`, k). Setting the index makes that stream independent of
+    /// how episodes are split between loops (evaluation threads) or skipped (a replay).
+    pub fn set_next_episode_index(&mut self, index: u64) {
+        self.episodes_begun = index;
+    }
+
     pub fn begin_episode(&mut self, goal_image: &Frame) -> Result<(), LoopError> {
         self.extractor
             .extract(goal_image, &mut self.goal)
             .map_err(LoopError::Perception)?;
         self.policy.reset();
+        self.sampler = splitmix64(self.cfg.action_seed ^ splitmix64(self.episodes_begun));
+        self.episodes_begun += 1;
         Ok(())
     }
 
@@ -401,7 +447,13 @@ where
         self.stats.record(Stage::Policy, t4.0 - t3.0);
         self.stats.record(Stage::Work, t4.0 - t0.0);
 
-        let action = output.greedy_action();
+        let action = match self.cfg.action_selection {
+            ActionSelection::Greedy => output.greedy_action(),
+            ActionSelection::Sample => {
+                self.sampler = splitmix64(self.sampler);
+                sample_action(&output.logits, self.sampler)
+            }
+        };
         let mut stage_ns = [0; Stage::ALL.len()];
         stage_ns[Stage::Capture as usize] = t1.0 - t0.0;
         stage_ns[Stage::Extract as usize] = t2.0 - t1.0;
@@ -414,6 +466,7 @@ where
             n_match,
             w_global,
             output,
+            chosen: Some(action),
             action: None,
             stage_ns,
             jitter_ns: 0,
@@ -469,5 +522,56 @@ where
             self.clock
                 .sleep_until(now + self.cfg.motion_poll, Duration::ZERO);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sampled_actions_follow_the_softmax_and_are_reproducible() {
+        // softmax([1, 0, -1]) = [0.665, 0.245, 0.090]
+        let logits = [1.0f32, 0.0, -1.0];
+        let mut counts = [0usize; Action::COUNT];
+        let mut state = splitmix64(7);
+        let mut first = Vec::new();
+        for i in 0..20_000 {
+            state = splitmix64(state);
+            let a = sample_action(&logits, state);
+            counts[a.index()] += 1;
+            if i < 32 {
+                first.push(a);
+            }
+        }
+        let p = counts.map(|c| c as f64 / 20_000.0);
+        for (got, want) in p.iter().zip([0.665, 0.245, 0.090]) {
+            assert!((got - want).abs() < 0.015, "frequencies {p:?}");
+        }
+        // Same seed, same stream; another seed, another stream.
+        let replay = |seed: u64| {
+            let mut s = splitmix64(seed);
+            (0..32)
+                .map(|_| {
+                    s = splitmix64(s);
+                    sample_action(&logits, s)
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(replay(7), first);
+        assert_ne!(replay(8), first);
+    }
+
+    #[test]
+    fn sampling_never_picks_an_action_with_zero_probability() {
+        let logits = [0.0f32, -200.0, 50.0];
+        let mut s = 1u64;
+        for _ in 0..1000 {
+            s = splitmix64(s);
+            assert_eq!(sample_action(&logits, s), Action::TurnRight);
+        }
+        // Extreme uniform draws stay in range.
+        assert_eq!(sample_action(&[0.0; 3], 0), Action::Forward);
+        assert_eq!(sample_action(&[0.0; 3], u64::MAX), Action::TurnRight);
     }
 }
