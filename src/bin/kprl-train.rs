@@ -325,8 +325,7 @@ fn probe(p: ProbeArgs) -> Result<()> {
     for v in variants {
         let t1 = std::time::Instant::now();
         let arch = PolicyArch::new(global_dim, fusion_of(v));
-        let r =
-            imitation_probe(&data, &val, n_envs, t_len, arch, &pc).map_err(anyhow::Error::msg)?;
+        let r = imitation_probe(&data, &val, n_envs, t_len, arch, &pc)?;
         println!(
             "\n{}: {} training rows, {} held-out; expert prior F/L/R {:.2}/{:.2}/{:.2}; prior CE {:.3}, majority accuracy {:.3} ({:.0} s)",
             r.variant,

@@ -66,17 +66,6 @@ pub fn imitation_probe(
     t_len: usize,
     arch: PolicyArch,
     cfg: &ProbeConfig,
-) -> Result<ProbeReport, String> {
-    run(train, val, n_envs, t_len, arch, cfg).map_err(|e| e.to_string())
-}
-
-fn run(
-    train: &[Rows],
-    val: &[Rows],
-    n_envs: usize,
-    t_len: usize,
-    arch: PolicyArch,
-    cfg: &ProbeConfig,
 ) -> CResult<ProbeReport> {
     let count = |chunks: &[Rows]| {
         let mut c = [0usize; 3];
