@@ -12,7 +12,6 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use runtime::features::Features;
-use runtime::msg::Frame;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
 
@@ -131,16 +130,8 @@ fn bench(onnx: &std::path::Path, iters: usize) -> Result<()> {
     let mut ex = OnnxExtractor::load(onnx, &OnnxExtractorConfig::default())
         .with_context(|| format!("loading {}", onnx.display()))?;
     let (w, h) = ex.input_size();
-    let mut frame = Frame::new(w, h);
-    for y in 0..h as usize {
-        for x in 0..w as usize {
-            // Checkerboard of 12 px squares with a diagonal gradient: plenty of corners.
-            let c = ((x / 12 + y / 12) % 2) as f32;
-            let v = (40.0 + 160.0 * c + 0.2 * (x + y) as f32).min(255.0) as u8;
-            let i = (y * w as usize + x) * 3;
-            frame.rgb[i..i + 3].fill(v);
-        }
-    }
+    // Checkerboard of 12 px squares with a diagonal gradient: plenty of corners.
+    let frame = kprl::bench::checker_frame(w, h);
     let mut out = Features::boxed(w, h, ex.desc_dim());
     for _ in 0..10 {
         ex.extract(&frame, &mut out)?;
