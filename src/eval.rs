@@ -9,7 +9,7 @@ use std::sync::Arc;
 use anyhow::{Context as _, Result};
 use runtime::clock::SimClock;
 use runtime::config::Config;
-use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, StepRecord};
+use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, SelfArrival, StepRecord};
 use runtime::features::RewardConfig;
 use runtime::msg::Frame;
 use sim_backend::{Episode, Scene, SimBackend, SimConfig};
@@ -17,13 +17,23 @@ use sim_backend::{Episode, Scene, SimBackend, SimConfig};
 use crate::wiring;
 
 /// How an episode decides it is over.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Arrival {
     /// The simulator's success oracle (the paper's protocol).
     Oracle,
-    /// The robot's own rule: stop at `n_match >= min_matches`.
-    SelfStop { min_matches: usize },
+    /// The robot's own rule (`control.arrival`).
+    SelfStop(SelfArrival),
+}
+
+impl Arrival {
+    /// `oracle` or `self-stop (<rule>)`, for tables and logs.
+    pub fn describe(&self) -> String {
+        match self {
+            Arrival::Oracle => "oracle".to_string(),
+            Arrival::SelfStop(rule) => format!("self-stop ({})", rule.describe()),
+        }
+    }
 }
 
 /// One row of the table: an algorithm (extractor + policy) under one arrival rule.
@@ -81,9 +91,10 @@ pub struct EvalResult {
     pub spl: f64,
     pub average_return: f64,
     pub mean_steps: f64,
-    /// The `n_match >= min` rule judged on every step of the oracle run.
+    /// The self-arrival rule judged on every step of the oracle run.
     pub detector: Option<DetectorCounts>,
-    pub detector_min_matches: usize,
+    /// That rule (`control.arrival`), described.
+    pub detector_rule: String,
     pub extractor_name: String,
     pub policy_name: String,
 }
@@ -92,7 +103,7 @@ pub struct EvalResult {
 struct Judge<'a> {
     sim: &'a SimBackend,
     arrival: Arrival,
-    detector_min: usize,
+    detector: SelfArrival,
     counts: DetectorCounts,
     n_first: Option<usize>,
     n_last: usize,
@@ -103,7 +114,7 @@ impl ArrivalCheck for Judge<'_> {
         self.n_first.get_or_insert(r.n_match);
         self.n_last = r.n_match;
         let truth = self.sim.is_success();
-        let fired = r.n_match >= self.detector_min;
+        let fired = self.detector.fires(r);
         match (fired, truth) {
             (true, true) => self.counts.true_pos += 1,
             (true, false) => self.counts.false_pos += 1,
@@ -112,7 +123,7 @@ impl ArrivalCheck for Judge<'_> {
         }
         match self.arrival {
             Arrival::Oracle => truth,
-            Arrival::SelfStop { min_matches } => r.n_match >= min_matches,
+            Arrival::SelfStop(rule) => rule.fires(r),
         }
     }
 }
@@ -136,7 +147,7 @@ fn run_share(
     start: usize,
     stride: usize,
     reward: RewardConfig,
-    detector_min: usize,
+    detector: SelfArrival,
 ) -> Result<Share> {
     let mut cfg = base_cfg.clone();
     cfg.models.extractor = spec.extractor.clone();
@@ -185,7 +196,7 @@ fn run_share(
         let mut judge = Judge {
             sim: &sim,
             arrival: spec.arrival,
-            detector_min,
+            detector,
             counts: DetectorCounts::default(),
             n_first: None,
             n_last: 0,
@@ -229,12 +240,10 @@ pub fn evaluate(
     reward: RewardConfig,
 ) -> Result<EvalResult> {
     let threads = threads.clamp(1, episodes.len().max(1));
-    let detector_min = cfg.control.arrival_min_matches as usize;
+    let detector = SelfArrival::from_config(&cfg.control);
     let shares: Vec<Result<Share>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads)
-            .map(|k| {
-                s.spawn(move || run_share(spec, cfg, episodes, k, threads, reward, detector_min))
-            })
+            .map(|k| s.spawn(move || run_share(spec, cfg, episodes, k, threads, reward, detector)))
             .collect();
         handles
             .into_iter()
@@ -264,7 +273,7 @@ pub fn evaluate(
         average_return: eps.iter().map(|e| e.ret).sum::<f64>() / n,
         mean_steps: eps.iter().map(|e| e.steps as f64).sum::<f64>() / n,
         detector: (spec.arrival == Arrival::Oracle).then_some(counts),
-        detector_min_matches: detector_min,
+        detector_rule: detector.describe(),
         spec: spec.clone(),
         episodes: eps,
         extractor_name: names.0,
@@ -279,10 +288,7 @@ pub fn markdown_table(results: &[EvalResult]) -> String {
          |---|---|---|---|---|---|---|---|---|\n",
     );
     for r in results {
-        let arrival = match r.spec.arrival {
-            Arrival::Oracle => "oracle".to_string(),
-            Arrival::SelfStop { min_matches } => format!("self-stop (n_match >= {min_matches})"),
-        };
+        let arrival = r.spec.arrival.describe();
         s.push_str(&format!(
             "| {} | {} | {} | {} | {} | {:.4} | {:.4} | {:.4} | {:.1} |\n",
             r.spec.algorithm,
@@ -299,8 +305,8 @@ pub fn markdown_table(results: &[EvalResult]) -> String {
     let det: Vec<&EvalResult> = results.iter().filter(|r| r.detector.is_some()).collect();
     if !det.is_empty() {
         s.push_str(
-            "\nArrival detector (n_match >= min) judged on every step of the oracle runs:\n\n\
-             | algorithm | policy | min matches | precision | recall | steps judged |\n|---|---|---|---|---|---|\n",
+            "\nArrival detector (control.arrival) judged on every step of the oracle runs:\n\n\
+             | algorithm | policy | rule | precision | recall | steps judged |\n|---|---|---|---|---|---|\n",
         );
         for r in det {
             let c = r.detector.unwrap_or_default();
@@ -308,7 +314,7 @@ pub fn markdown_table(results: &[EvalResult]) -> String {
                 "| {} | {} | {} | {:.3} | {:.3} | {} |\n",
                 r.spec.algorithm,
                 r.policy_name,
-                r.detector_min_matches,
+                r.detector_rule,
                 c.precision(),
                 c.recall(),
                 c.true_pos + c.false_pos + c.false_neg + c.true_neg

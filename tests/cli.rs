@@ -240,3 +240,38 @@ fn default_run_uses_xfeat_and_the_shipped_policy() {
     assert!(so.contains("policy     keypointrl"), "{so}");
     assert!(!so.contains("PLACEHOLDER"), "{so}");
 }
+
+#[test]
+fn self_stop_follows_the_configured_arrival_rule() {
+    // A logistic detector that always fires ends the episode before the first command; one
+    // that never fires (p_min = 1) runs to the step limit; an unknown rule is refused.
+    let run = |name: &str, text: &str| {
+        let p = write_config(name, text);
+        kprl_run(&[
+            "--config",
+            p.to_str().unwrap(),
+            "--self-stop",
+            "--sim-clock",
+            "--max-steps",
+            "3",
+        ])
+    };
+    let o = run(
+        "always.toml",
+        "[control]\narrival = \"logistic\"\narrival_logistic = { bias = 10.0, w_match = 0.0, w_cos = 0.0, p_min = 0.5 }\n",
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("1 steps, arrived true"), "{out}");
+    assert!(out.contains("0 commands"), "{out}");
+    let o = run(
+        "never.toml",
+        "[control]\narrival = \"logistic\"\narrival_logistic = { bias = 10.0, w_match = 0.0, w_cos = 0.0, p_min = 1.0 }\n",
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("3 steps, arrived false"), "{out}");
+    let o = run("bad.toml", "[control]\narrival = \"oracle\"\n");
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("arrival"), "{}", stderr(&o));
+}

@@ -1,12 +1,12 @@
 //! After warm-up, a control step allocates nothing in code we own: camera (simulator
-//! render), extractor and matching, policy, command and motion wait, stats.
+//! render), extractor and matching, policy, arrival check, command and motion wait, stats.
 //!
 //! A counting global allocator (`support::alloc`) counts allocations made on this test's
 //! thread while armed.
 
 use core::time::Duration;
 use runtime::clock::SimClock;
-use runtime::control::{ControlLoop, LoopConfig, NeverArrive};
+use runtime::control::{ControlLoop, LogisticArrival, LoopConfig, SelfArrival};
 use runtime::msg::Frame;
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
 use sim_backend::episode::sample_episodes_in_scene;
@@ -50,7 +50,13 @@ fn control_steps_do_not_allocate_after_warm_up() {
     )
     .unwrap();
     lp.begin_episode(&goal).unwrap();
-    let mut arrival = NeverArrive;
+    // The learned arrival rule is evaluated every step (p_min = 1 never fires: P < 1 here).
+    let mut arrival = SelfArrival::Logistic(LogisticArrival {
+        bias: 0.0,
+        w_match: 1.0,
+        w_cos: -1.0,
+        p_min: 1.0,
+    });
     for step in 0..20 {
         lp.step(step, &mut arrival).unwrap();
     }

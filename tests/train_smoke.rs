@@ -36,6 +36,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
         seed: 3,
         frames,
         bc_frames,
+        bc_mix_frames: None,
         workers: 2,
         envs_per_worker: 2,
         rollout: 64,

@@ -30,6 +30,18 @@ pub enum ActionSelection {
     Sample,
 }
 
+/// How a robot decides on its own that it has arrived (`control.arrival`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ArrivalRule {
+    /// `n_match >= control.arrival_min_matches` (the published deployed variant: 15).
+    MatchCount,
+    /// `control.arrival_logistic`: P(arrived | n_match, cos_dist) >= p_min, fitted offline by
+    /// `kprl-train arrival` on training scenes (the default: on 240 held-out episodes it
+    /// stops the shipped policy successfully 1.8x as often as the match count).
+    Logistic,
+}
+
 /// ODrive CAN Simple firmware generation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum OdriveProtocol {
@@ -130,8 +142,12 @@ pub struct ControlConfig {
     pub motion_poll_ms: f64,
     /// Lowe ratio for the mutual-nearest-neighbour matcher.
     pub match_ratio: f64,
-    /// Self-decided arrival (no oracle on a robot): stop when this many keypoints match.
+    /// Self-decided arrival rule (no oracle on a robot).
+    pub arrival: ArrivalRule,
+    /// `arrival = "match-count"`: stop when this many keypoints match.
     pub arrival_min_matches: i64,
+    /// `arrival = "logistic"`: the fitted detector (`kprl-train arrival` prints one).
+    pub arrival_logistic: crate::control::LogisticArrival,
     pub action_selection: ActionSelection,
     /// Seed of `action_selection = "sample"` (episode k uses a stream derived from seed, k).
     pub action_seed: i64,
@@ -196,7 +212,9 @@ impl Default for ControlConfig {
             max_steps: 500,
             motion_poll_ms: 5.0,
             match_ratio: 0.8,
+            arrival: ArrivalRule::Logistic,
             arrival_min_matches: 15,
+            arrival_logistic: crate::control::LogisticArrival::DEFAULT,
             action_selection: ActionSelection::Greedy,
             action_seed: 0,
         }
@@ -384,6 +402,24 @@ impl Config {
             crate::features::MAX_KEYPOINTS as i64,
             "",
         );
+        let lg = &l.arrival_logistic;
+        for (name, v) in [
+            ("control.arrival_logistic.bias", lg.bias),
+            ("control.arrival_logistic.w_match", lg.w_match),
+            ("control.arrival_logistic.w_cos", lg.w_cos),
+        ] {
+            if !v.is_finite() {
+                p.push(format!("{name} = {v} is not a finite number"));
+            }
+        }
+        range_f(
+            &mut p,
+            "control.arrival_logistic.p_min",
+            lg.p_min as f64,
+            0.0,
+            1.0,
+            "",
+        );
         range_i(
             &mut p,
             "control.action_seed",
@@ -456,6 +492,30 @@ mod tests {
     }
 
     use super::*;
+
+    #[test]
+    fn logistic_arrival_parses_and_is_checked() {
+        let c = Config::from_toml_str(
+            "[control]\narrival = \"logistic\"\narrival_logistic = { bias = 1.5, w_match = 8.0, w_cos = -7.5, p_min = 0.6 }\n",
+            "x",
+        )
+        .unwrap();
+        assert_eq!(c.control.arrival, ArrivalRule::Logistic);
+        assert_eq!(c.control.arrival_logistic.w_cos, -7.5);
+        let err = |text: &str| Config::from_toml_str(text, "x").unwrap_err().to_string();
+        let msg = err("[control]\narrival_logistic = { bias = 1.5, w_match = 8.0, w_cos = -7.5, p_min = 1.5 }\n");
+        assert!(
+            msg.contains("control.arrival_logistic.p_min = 1.5"),
+            "{msg}"
+        );
+        let msg = err("[control]\narrival_logistic = { bias = 1.5, w_match = 8.0, p_min = 0.5 }\n");
+        assert!(msg.contains("w_cos"), "{msg}");
+        let msg = err("[control]\narrival = \"oracle\"\n");
+        assert!(
+            msg.contains("match-count") && msg.contains("logistic"),
+            "{msg}"
+        );
+    }
 
     #[test]
     fn empty_file_is_the_default_and_valid() {

@@ -14,7 +14,8 @@
 
 use crate::config::{ActionSelection, Config, OverrunPolicy};
 use crate::features::{
-    fusion_weight, match_features, DescriptorCode, Features, MatchSet, MAX_KEYPOINTS,
+    cosine_distance, fusion_weight, match_features, DescriptorCode, Features, MatchSet,
+    MAX_KEYPOINTS,
 };
 use crate::hal::{Camera, Clock, DriveBase, HalError};
 use crate::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
@@ -121,6 +122,8 @@ pub struct StepRecord {
     pub step: u32,
     pub t0: Instant,
     pub n_match: usize,
+    /// Cosine distance between the observation's and the goal's global descriptors.
+    pub cos_dist: f32,
     pub w_global: f32,
     pub output: PolicyOutput,
     /// The action the loop chose from `output` (greedy or sampled, per
@@ -169,7 +172,7 @@ pub trait ArrivalCheck {
 
 /// Self-decided arrival: stop when at least `min_matches` keypoints match the goal image
 /// (the published deployed variant of the method uses 15).
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct MatchCountArrival {
     pub min_matches: usize,
 }
@@ -177,6 +180,93 @@ pub struct MatchCountArrival {
 impl ArrivalCheck for MatchCountArrival {
     fn arrived(&mut self, record: &StepRecord) -> bool {
         record.n_match >= self.min_matches
+    }
+}
+
+/// Learned arrival: a logistic model of P(success | n_match, cos_dist(g_obs, g_goal)) fitted
+/// offline on training-scene views around goals (`kprl-train arrival`), firing when the
+/// probability reaches `p_min`. Both inputs are what the loop already computes for the
+/// fusion weight, so it costs nothing and allocates nothing.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogisticArrival {
+    pub bias: f32,
+    /// Weight of `n_match / 48`.
+    pub w_match: f32,
+    /// Weight of the global descriptors' cosine distance (0 = same direction, 2 = opposite).
+    pub w_cos: f32,
+    /// Fire at this probability or above.
+    pub p_min: f32,
+}
+
+impl LogisticArrival {
+    /// Fitted by `kprl-train arrival` (defaults: 100 goals x 24 views in each of the 8
+    /// training scenes, `--max-fpr 0.01`, seed 1) for the default extractor (XFeat f32,
+    /// 160x120, 1x) and matcher (ratio 0.8): precision 0.773, recall 0.256 on those views.
+    /// Another extractor or scale needs its own fit. See `models/policy/MODEL_CARD.md`.
+    pub const DEFAULT: LogisticArrival = LogisticArrival {
+        bias: 1.836_030_1,
+        w_match: 8.385_293,
+        w_cos: -7.621_910_6,
+        p_min: 0.613_152_1,
+    };
+
+    /// P(arrived) for one step's matches and global distance.
+    pub fn probability(&self, n_match: usize, cos_dist: f32) -> f32 {
+        let z = self.bias
+            + self.w_match * (n_match.min(MAX_KEYPOINTS) as f32 / MAX_KEYPOINTS as f32)
+            + self.w_cos * cos_dist;
+        1.0 / (1.0 + (-z).exp())
+    }
+}
+
+impl ArrivalCheck for LogisticArrival {
+    fn arrived(&mut self, record: &StepRecord) -> bool {
+        self.probability(record.n_match, record.cos_dist) >= self.p_min
+    }
+}
+
+/// The self-decided arrival rule a robot runs, as configured (`control.arrival`).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SelfArrival {
+    MatchCount(MatchCountArrival),
+    Logistic(LogisticArrival),
+}
+
+impl SelfArrival {
+    pub fn from_config(c: &crate::config::ControlConfig) -> Self {
+        match c.arrival {
+            crate::config::ArrivalRule::MatchCount => SelfArrival::MatchCount(MatchCountArrival {
+                min_matches: c.arrival_min_matches as usize,
+            }),
+            crate::config::ArrivalRule::Logistic => SelfArrival::Logistic(c.arrival_logistic),
+        }
+    }
+
+    /// Whether the rule fires on `record` (no state: the same record gives the same answer).
+    pub fn fires(&self, record: &StepRecord) -> bool {
+        match *self {
+            SelfArrival::MatchCount(mut m) => m.arrived(record),
+            SelfArrival::Logistic(mut l) => l.arrived(record),
+        }
+    }
+
+    /// One line for logs and tables.
+    pub fn describe(&self) -> String {
+        match self {
+            SelfArrival::MatchCount(m) => format!("n_match >= {}", m.min_matches),
+            SelfArrival::Logistic(l) => format!(
+                "logistic P(arrived; n_match, cos_dist) >= {} (bias {}, w_match {}, w_cos {})",
+                l.p_min, l.bias, l.w_match, l.w_cos
+            ),
+        }
+    }
+}
+
+impl ArrivalCheck for SelfArrival {
+    fn arrived(&mut self, record: &StepRecord) -> bool {
+        self.fires(record)
     }
 }
 
@@ -426,6 +516,7 @@ where
         );
         let n_match = self.matches.n_match();
         let w_global = fusion_weight(&self.obs.global, &self.goal.global, n_match, MAX_KEYPOINTS);
+        let cos_dist = cosine_distance(&self.obs.global, &self.goal.global);
         let t3 = self.clock.now();
         let mut output = PolicyOutput::default();
         let input = PolicyInput {
@@ -464,6 +555,7 @@ where
             step,
             t0,
             n_match,
+            cos_dist,
             w_global,
             output,
             chosen: Some(action),
@@ -528,6 +620,40 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn self_arrival_rules_fire_on_what_they_read() {
+        let rec = |n_match, cos_dist| StepRecord {
+            n_match,
+            cos_dist,
+            ..StepRecord::default()
+        };
+        let count = SelfArrival::MatchCount(MatchCountArrival { min_matches: 15 });
+        assert!(count.fires(&rec(15, 2.0)) && !count.fires(&rec(14, 0.0)));
+        // P = sigmoid(2 + 8 n/48 - 8 cos): 0.5 at n = 0, cos = 0.25.
+        let lg = LogisticArrival {
+            bias: 2.0,
+            w_match: 8.0,
+            w_cos: -8.0,
+            p_min: 0.5,
+        };
+        assert!((lg.probability(0, 0.25) - 0.5).abs() < 1e-6);
+        let rule = SelfArrival::Logistic(lg);
+        assert!(rule.fires(&rec(0, 0.2)) && !rule.fires(&rec(0, 0.3)));
+        assert!(rule.fires(&rec(6, 0.3)), "matches raise the probability");
+        // More than 48 matches cannot push it further than 48.
+        assert_eq!(lg.probability(500, 1.0), lg.probability(48, 1.0));
+        let mut c = crate::config::Config::default().control;
+        assert_eq!(
+            SelfArrival::from_config(&c),
+            SelfArrival::Logistic(LogisticArrival::DEFAULT)
+        );
+        c.arrival_logistic = lg;
+        assert_eq!(SelfArrival::from_config(&c), rule);
+        c.arrival = crate::config::ArrivalRule::MatchCount;
+        assert_eq!(SelfArrival::from_config(&c), count);
+        assert!(rule.describe().contains("logistic"));
+    }
 
     #[test]
     fn sampled_actions_follow_the_softmax_and_are_reproducible() {

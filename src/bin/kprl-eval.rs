@@ -32,7 +32,7 @@ struct Cli {
     #[arg(long, default_value = "xfeat")]
     extractor: String,
     /// Arrival rule: the simulator's success oracle (the paper's protocol), self-decided
-    /// stopping (n_match >= control.arrival_min_matches, as on a robot), or both.
+    /// stopping (`control.arrival`, as on a robot), or both.
     #[arg(long, value_enum, default_value = "both")]
     arrival: ArrivalArg,
     /// Robot config (TOML) for the loop settings.
@@ -103,9 +103,7 @@ fn try_main() -> Result<()> {
         r_success: cli.r_success,
     };
     let mut results = Vec::new();
-    let self_stop = Arrival::SelfStop {
-        min_matches: cfg.control.arrival_min_matches as usize,
-    };
+    let self_stop = Arrival::SelfStop(runtime::control::SelfArrival::from_config(&cfg.control));
     let arrivals = match cli.arrival {
         ArrivalArg::Oracle => vec![Arrival::Oracle],
         ArrivalArg::SelfStop => vec![self_stop],
@@ -123,7 +121,8 @@ fn try_main() -> Result<()> {
             let r = evaluate(&spec, &cfg, &eps, cli.threads, reward)
                 .with_context(|| format!("evaluating {name}"))?;
             eprintln!(
-                "kprl-eval: {name} ({arrival:?}): SR {:.3} SPL {:.3} on {} episodes in {:.0} s",
+                "kprl-eval: {name} ({}): SR {:.3} SPL {:.3} on {} episodes in {:.0} s",
+                arrival.describe(),
                 r.success_rate,
                 r.spl,
                 r.episodes.len(),

@@ -51,6 +51,10 @@ enum Cmd {
     /// supervised learning and prints held-out cross-entropy/accuracy against the label
     /// prior — whether the observations carry the expert's decision at all.
     Probe(ProbeArgs),
+    /// Fits the learned arrival detector (`control.arrival = "logistic"`): labels views around
+    /// goals of the training scenes with the simulator's success test and fits P(arrived |
+    /// n_match, cos_dist) by logistic regression; prints the `[control]` lines to use.
+    Arrival(ArrivalArgs),
     /// Exports a checkpoint folder to policy.onnx + policy_int8.onnx.
     Export {
         /// A folder written by kprl-train (policy.safetensors + train_config.json).
@@ -94,6 +98,10 @@ struct TrainArgs {
     /// Frames of imitation warm-up (oracle actions, DAgger-style mixing) before PPO; 0 = pure PPO.
     #[arg(long, default_value_t = 0)]
     bc_frames: u64,
+    /// Frames over which the warm-up's expert mixing decays from 1 to 0 (default: all of
+    /// --bc-frames); after it the network drives and still learns the expert's labels.
+    #[arg(long)]
+    bc_mix_frames: Option<u64>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Worker threads (each runs its own extractor).
@@ -161,13 +169,43 @@ struct ProbeArgs {
     /// Episode step limit while recording (the expert needs ~30 steps).
     #[arg(long, default_value_t = 300)]
     max_steps: u32,
+    #[command(flatten)]
+    ex: ExtractorArgs,
+    /// Also write the reports as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// The extractor a probe or fit observes through.
+#[derive(clap::Args)]
+struct ExtractorArgs {
     /// Extractor ONNX file (default: the generated XFeat).
     #[arg(long)]
     extractor: Option<PathBuf>,
     /// Detection scale (see the training options).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
     extractor_upsample: u8,
-    /// Also write the reports as JSON here.
+}
+
+#[derive(clap::Args)]
+struct ArrivalArgs {
+    /// Goals sampled per training scene.
+    #[arg(long, default_value_t = 100)]
+    goals_per_scene: usize,
+    /// Views rendered around each goal (half within 1.5 m / 40 deg of it, half within 4 m).
+    #[arg(long, default_value_t = 24)]
+    views_per_goal: usize,
+    /// Largest false-positive rate allowed on the sampled (nearby, hard) negatives.
+    #[arg(long, default_value_t = 0.01)]
+    max_fpr: f64,
+    /// Lowe ratio of the matcher (the runtime's `control.match_ratio`).
+    #[arg(long, default_value_t = runtime::features::DEFAULT_RATIO)]
+    match_ratio: f32,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[command(flatten)]
+    ex: ExtractorArgs,
+    /// Also write the fitted model, its quality and every sample as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
 }
@@ -187,6 +225,7 @@ fn try_main() -> Result<()> {
         Some(Cmd::Plot { csv, out }) => kprl::train_plot::plot_success(&csv, &out),
         Some(Cmd::Export { dir }) => export(&dir),
         Some(Cmd::Probe(p)) => probe(p),
+        Some(Cmd::Arrival(a)) => arrival(a),
         None => train(cli.train),
     }
 }
@@ -218,6 +257,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
         seed: a.seed,
         frames: a.frames,
         bc_frames: a.bc_frames,
+        bc_mix_frames: a.bc_mix_frames,
         workers: a.workers,
         envs_per_worker: a.envs_per_worker,
         rollout: a.rollout,
@@ -279,18 +319,81 @@ fn fusion_of(v: Variant) -> Fusion {
     }
 }
 
+fn arrival(a: ArrivalArgs) -> Result<()> {
+    use sim_backend::train::arrival::{collect, fit, quality};
+    if a.goals_per_scene == 0 || a.views_per_goal < 2 || !(0.0..1.0).contains(&a.max_fpr) {
+        bail!("--goals-per-scene must be >= 1, --views-per-goal >= 2 and --max-fpr in [0, 1)");
+    }
+    if !(a.match_ratio > 0.0 && a.match_ratio <= 1.0) {
+        bail!("--match-ratio must be in (0, 1]");
+    }
+    let (ex_path, _, scenes, factory) =
+        environments(&a.ex.extractor, a.ex.extractor_upsample as usize)?;
+    let mut ex = factory().map_err(anyhow::Error::msg)?;
+    let t0 = std::time::Instant::now();
+    let samples = collect(
+        ex.as_mut(),
+        &scenes,
+        a.goals_per_scene,
+        a.views_per_goal,
+        a.match_ratio,
+        a.seed,
+    )
+    .map_err(anyhow::Error::msg)?;
+    let model = fit(&samples, a.max_fpr).map_err(anyhow::Error::msg)?;
+    let fitted = quality(&samples, |s| {
+        model.probability(s.n_match as usize, s.cos_dist) >= model.p_min
+    });
+    let rule15 = quality(&samples, |s| s.n_match >= 15);
+    eprintln!(
+        "kprl-train arrival: {} views ({} successes) through {} in {:.0} s",
+        samples.len(),
+        fitted.positives,
+        ex_path.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    println!(
+        "fitted logistic: precision {:.3} recall {:.3} false-positive rate {:.4}",
+        fitted.precision, fitted.recall, fitted.false_positive_rate
+    );
+    println!(
+        "n_match >= 15:   precision {:.3} recall {:.3} false-positive rate {:.4}",
+        rule15.precision, rule15.recall, rule15.false_positive_rate
+    );
+    println!(
+        "[control]\narrival = \"logistic\"\narrival_logistic = {{ bias = {}, w_match = {}, w_cos = {}, p_min = {} }}",
+        model.bias, model.w_match, model.w_cos, model.p_min
+    );
+    if let Some(path) = &a.json {
+        let doc = serde_json::json!({
+            "extractor": ex_path.display().to_string(),
+            "extractor_upsample": a.ex.extractor_upsample,
+            "max_fpr": a.max_fpr,
+            "match_ratio": a.match_ratio,
+            "seed": a.seed,
+            "model": model,
+            "fitted": fitted,
+            "n_match_15": rule15,
+            "samples": samples,
+        });
+        std::fs::write(path, serde_json::to_string(&doc)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 fn probe(p: ProbeArgs) -> Result<()> {
     use sim_backend::train::probe::{imitation_probe, ProbeConfig};
     if p.chunks == 0 || p.val_chunks == 0 || p.epochs == 0 || p.batch_envs == 0 {
         bail!("--chunks, --val-chunks, --epochs and --batch-envs must be at least 1");
     }
     let (ex_path, global_dim, scenes, factory) =
-        environments(&p.extractor, p.extractor_upsample as usize)?;
+        environments(&p.ex.extractor, p.ex.extractor_upsample as usize)?;
     // The default training settings (rollout 128, 8 environments), with this seed.
     let args = Cli::parse_from(["kprl-train", "--seed", &p.seed.to_string()]).train;
     let mut cfg = config_from_args(&args, global_dim);
     cfg.env.max_steps = p.max_steps;
-    cfg.extractor_upsample = p.extractor_upsample as usize;
+    cfg.extractor_upsample = p.ex.extractor_upsample as usize;
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut trainer =
         Trainer::new(cfg.clone(), scenes, factory, None).map_err(anyhow::Error::msg)?;

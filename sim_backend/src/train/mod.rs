@@ -6,6 +6,7 @@
 //! Output: safetensors checkpoints (`models::policy` exports them to ONNX), a CSV log, and
 //! `train_state.json` to resume from.
 
+pub mod arrival;
 pub mod env;
 pub mod net;
 pub mod ppo;

@@ -31,6 +31,11 @@ pub struct TrainConfig {
     pub frames: u64,
     /// Frames at the start spent on the imitation warm-up (0 = pure PPO).
     pub bc_frames: u64,
+    /// Frames over which the warm-up's expert mixing decays from 1 to 0 (`None` = the whole
+    /// warm-up). Shorter than `bc_frames`: the rest of the warm-up imitates the expert on
+    /// states the network's own actions reach (DAgger without the expert driving).
+    #[serde(default)]
+    pub bc_mix_frames: Option<u64>,
     pub workers: usize,
     pub envs_per_worker: usize,
     /// Rollout length per environment per update.
@@ -453,7 +458,8 @@ impl Trainer {
         // Probability of executing the expert's action during the warm-up (DAgger-style
         // mixing, decaying to 0 over the warm-up).
         let beta = if bc {
-            1.0 - self.state.frames as f64 / c.bc_frames.max(1) as f64
+            let mix = c.bc_mix_frames.unwrap_or(c.bc_frames).max(1);
+            (1.0 - self.state.frames as f64 / mix as f64).max(0.0)
         } else {
             0.0
         };

@@ -72,8 +72,8 @@ struct Args {
     #[arg(long, value_enum, value_name = "POLICY")]
     overrun_policy: Option<OverrunArg>,
 
-    /// Simulator: end episodes on self-decided arrival (n_match >= control.arrival_min_matches)
-    /// instead of the simulator's success oracle, as a robot must.
+    /// Simulator: end episodes on self-decided arrival (`control.arrival`: n_match >=
+    /// control.arrival_min_matches, or the fitted logistic detector) instead of the simulator's success oracle, as a robot must.
     #[arg(long)]
     self_stop: bool,
 

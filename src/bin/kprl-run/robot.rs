@@ -8,7 +8,7 @@ use kprl::summary::{EpisodeResult, RunSummary};
 use kprl::wiring;
 use runtime::clock::MonotonicClock;
 use runtime::config::Config;
-use runtime::control::{ControlLoop, LoopConfig, MatchCountArrival};
+use runtime::control::{ControlLoop, LoopConfig, SelfArrival};
 use runtime::hal::Clock;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -100,9 +100,7 @@ pub fn run(
     let mut results = Vec::new();
     let mut fault = None;
     for index in 0..args.episodes {
-        let mut arrival = MatchCountArrival {
-            min_matches: cfg.control.arrival_min_matches as usize,
-        };
+        let mut arrival = SelfArrival::from_config(&cfg.control);
         let result = match rec.as_mut() {
             Some(r) => {
                 r.begin_episode(recorder::EpisodeStart {

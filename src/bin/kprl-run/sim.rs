@@ -18,7 +18,7 @@ use recorder::{CanRecord, EpisodeStart, Pose2, Recorder};
 use runtime::clock::{FastForwardClock, MonotonicClock, SimClock};
 use runtime::config::Config;
 use runtime::control::{
-    ArrivalCheck, ControlLoop, LoopConfig, MatchCountArrival, StepObserver, StepRecord, StepView,
+    ArrivalCheck, ControlLoop, LoopConfig, SelfArrival, StepObserver, StepRecord, StepView,
 };
 use runtime::hal::{Clock, DriveBase};
 use runtime::msg::Frame;
@@ -326,9 +326,7 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                 info: serde_json::json!({ "sim_episode": ep }),
             });
         }
-        let mut arrival_match = MatchCountArrival {
-            min_matches: cfg.control.arrival_min_matches as usize,
-        };
+        let mut arrival_match = SelfArrival::from_config(&cfg.control);
         let mut oracle = SimOracle(&sim);
         let arrival: &mut dyn ArrivalCheck = if args.self_stop {
             &mut arrival_match

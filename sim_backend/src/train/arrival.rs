@@ -1,0 +1,295 @@
+//! Learned arrival detector: fits `runtime::control::LogisticArrival` on training-scene
+//! views around goals.
+//!
+//! A robot has no success signal, so it must decide from what it sees that it has arrived.
+//! The published rule (stop at `n_match >= 15`) almost never fires in our scenes at 160x120
+//! (recall 0.024 on the policy's own steps): near the goal only a handful of the 48
+//! keypoints match. The global descriptor carries more of it. This module samples views at
+//! random poses around goals of the training scenes — half of them near (within 1.5 m and
+//! 40 degrees of the goal pose, where the success boundary is), half anywhere within 4 m —
+//! labels each with the simulator's success test, and fits
+//! `P(success) = sigmoid(bias + w_match * n/48 + w_cos * cos_dist)` by Newton's method.
+//! The threshold is chosen for a false-positive rate on these (hard, nearby) negatives,
+//! because a single false stop ends an episode as a failure.
+
+use std::sync::Arc;
+
+use runtime::control::LogisticArrival;
+use runtime::features::{
+    cosine_distance, match_features, DescriptorCode, Features, MatchSet, MAX_KEYPOINTS,
+};
+use runtime::msg::Frame;
+use runtime::perception::Extractor;
+
+use crate::episode::{is_success, sample_episode};
+use crate::motion::{wrap_angle, Pose};
+use crate::rng::{mix_seed, Rng};
+use crate::{Scene, SimBackend, SimConfig};
+
+/// One labelled view.
+#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+pub struct ArrivalSample {
+    pub n_match: u32,
+    pub cos_dist: f32,
+    pub success: bool,
+    pub geodesic_m: f32,
+    /// |yaw - goal yaw|, degrees.
+    pub yaw_err_deg: f32,
+}
+
+/// Renders and labels `goals_per_scene * views_per_goal` views per scene through
+/// `extractor` and the runtime's matcher (Lowe ratio `ratio`). Deterministic given `seed`.
+pub fn collect<E: Extractor + ?Sized>(
+    extractor: &mut E,
+    scenes: &[Arc<Scene>],
+    goals_per_scene: usize,
+    views_per_goal: usize,
+    ratio: f32,
+    seed: u64,
+) -> Result<Vec<ArrivalSample>, String> {
+    let (w, h) = extractor.input_size();
+    let d = extractor.desc_dim();
+    let cfg = SimConfig {
+        width: w,
+        height: h,
+        noise: false,
+        seed,
+        ..SimConfig::default()
+    };
+    let mut frame = Frame::new(w, h);
+    let mut goal = Features::boxed(w, h, d);
+    let mut obs = Features::boxed(w, h, d);
+    let mut matches = MatchSet::default();
+    let code = DescriptorCode::default_for(d);
+    let mut rng = Rng::new(mix_seed(seed, 0xa441_7a1));
+    let mut out = Vec::with_capacity(scenes.len() * goals_per_scene * views_per_goal);
+    let mut id = seed.wrapping_mul(7_919);
+    for scene in scenes {
+        let sim = SimBackend::from_shared_scene(scene.clone(), cfg.clone());
+        for _ in 0..goals_per_scene {
+            let ep = loop {
+                id += 1;
+                if let Some(ep) = sample_episode(scene, &mut rng, id) {
+                    break ep;
+                }
+            };
+            sim.set_episode(&ep).map_err(|e| e.to_string())?;
+            sim.render_goal(&mut frame).map_err(|e| e.to_string())?;
+            extractor
+                .extract(&frame, &mut goal)
+                .map_err(|e| e.to_string())?;
+            let mut taken = 0;
+            let mut tries = 0;
+            while taken < views_per_goal && tries < views_per_goal * 20 {
+                tries += 1;
+                let near = taken % 2 == 0;
+                let (r_max, yaw_max) = if near { (1.5, 40.0f64) } else { (4.0, 180.0) };
+                let r = r_max * rng.f64().sqrt();
+                let th = rng.range_f64(-std::f64::consts::PI, std::f64::consts::PI);
+                let yaw = wrap_angle(ep.goal.yaw + rng.range_f64(-yaw_max, yaw_max).to_radians());
+                let pose = Pose::new(ep.goal.x + r * th.cos(), ep.goal.y + r * th.sin(), yaw);
+                if sim.set_pose(pose).is_err() {
+                    continue;
+                }
+                let geo = sim.geodesic_to_goal();
+                if !geo.is_finite() {
+                    continue;
+                }
+                sim.render_at(pose, &mut frame).map_err(|e| e.to_string())?;
+                extractor
+                    .extract(&frame, &mut obs)
+                    .map_err(|e| e.to_string())?;
+                match_features(&obs, &goal, &code, ratio, &mut matches);
+                out.push(ArrivalSample {
+                    n_match: matches.n_match() as u32,
+                    cos_dist: cosine_distance(&obs.global, &goal.global),
+                    success: is_success(geo, yaw, ep.goal.yaw),
+                    geodesic_m: geo as f32,
+                    yaw_err_deg: wrap_angle(yaw - ep.goal.yaw).abs().to_degrees() as f32,
+                });
+                taken += 1;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Detector quality on a sample set.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct ArrivalQuality {
+    pub positives: usize,
+    pub negatives: usize,
+    pub precision: f64,
+    pub recall: f64,
+    pub false_positive_rate: f64,
+}
+
+/// How `fires` does on `samples`.
+pub fn quality(
+    samples: &[ArrivalSample],
+    fires: impl Fn(&ArrivalSample) -> bool,
+) -> ArrivalQuality {
+    let (mut tp, mut fp, mut fneg, mut tn) = (0usize, 0usize, 0usize, 0usize);
+    for s in samples {
+        match (fires(s), s.success) {
+            (true, true) => tp += 1,
+            (true, false) => fp += 1,
+            (false, true) => fneg += 1,
+            (false, false) => tn += 1,
+        }
+    }
+    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    ArrivalQuality {
+        positives: tp + fneg,
+        negatives: fp + tn,
+        precision: ratio(tp, tp + fp),
+        recall: ratio(tp, tp + fneg),
+        false_positive_rate: ratio(fp, fp + tn),
+    }
+}
+
+/// Logistic regression by Newton's method (a small ridge keeps it finite on separable
+/// data), then `p_min` = the lowest probability whose false-positive rate on `samples`
+/// stays at or below `max_fpr`.
+pub fn fit(samples: &[ArrivalSample], max_fpr: f64) -> Result<LogisticArrival, String> {
+    let pos = samples.iter().filter(|s| s.success).count();
+    if pos == 0 || pos == samples.len() {
+        return Err(format!(
+            "arrival fit needs both outcomes: {pos} of {} views are successes",
+            samples.len()
+        ));
+    }
+    let x = |s: &ArrivalSample| {
+        [
+            1.0f64,
+            s.n_match.min(MAX_KEYPOINTS as u32) as f64 / MAX_KEYPOINTS as f64,
+            s.cos_dist as f64,
+        ]
+    };
+    let mut beta = [0.0f64; 3];
+    for _ in 0..50 {
+        let mut g = [0.0f64; 3];
+        let mut hm = [[0.0f64; 3]; 3];
+        for (a, row) in hm.iter_mut().enumerate() {
+            row[a] = 1e-4;
+        }
+        for s in samples {
+            let xi = x(s);
+            let z: f64 = (0..3).map(|k| beta[k] * xi[k]).sum();
+            let p = 1.0 / (1.0 + (-z).exp());
+            let y = if s.success { 1.0 } else { 0.0 };
+            for a in 0..3 {
+                g[a] += (p - y) * xi[a];
+                for b in 0..3 {
+                    hm[a][b] += p * (1.0 - p) * xi[a] * xi[b];
+                }
+            }
+        }
+        for (a, ga) in g.iter_mut().enumerate() {
+            *ga += 1e-4 * beta[a];
+        }
+        let step = solve3(&hm, &g).ok_or("arrival fit: singular Hessian")?;
+        for k in 0..3 {
+            beta[k] -= step[k];
+        }
+        if step.iter().map(|v| v * v).sum::<f64>() < 1e-18 {
+            break;
+        }
+    }
+    let model = LogisticArrival {
+        bias: beta[0] as f32,
+        w_match: beta[1] as f32,
+        w_cos: beta[2] as f32,
+        p_min: 1.0,
+    };
+    // Negatives' probabilities, highest first: the threshold sits just above the
+    // (max_fpr * negatives)-th of them.
+    let mut neg: Vec<f32> = samples
+        .iter()
+        .filter(|s| !s.success)
+        .map(|s| model.probability(s.n_match as usize, s.cos_dist))
+        .collect();
+    neg.sort_by(|a, b| b.total_cmp(a));
+    let allowed = (max_fpr * neg.len() as f64).floor() as usize;
+    let p_min = if allowed >= neg.len() {
+        0.0
+    } else {
+        (neg[allowed] + f32::EPSILON).min(1.0)
+    };
+    Ok(LogisticArrival { p_min, ..model })
+}
+
+/// `m x = b` for a 3x3 `m` by Cramer's rule (`None` if singular).
+fn solve3(m: &[[f64; 3]; 3], b: &[f64; 3]) -> Option<[f64; 3]> {
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(m);
+    if d.abs() < 1e-300 || !d.is_finite() {
+        return None;
+    }
+    let mut x = [0.0; 3];
+    for (k, xk) in x.iter_mut().enumerate() {
+        let mut mk = *m;
+        for r in 0..3 {
+            mk[r][k] = b[r];
+        }
+        *xk = det(&mk) / d;
+    }
+    Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(n: u32, cos: f32, success: bool) -> ArrivalSample {
+        ArrivalSample {
+            n_match: n,
+            cos_dist: cos,
+            success,
+            geodesic_m: 0.0,
+            yaw_err_deg: 0.0,
+        }
+    }
+
+    #[test]
+    fn solve3_inverts_a_known_system() {
+        let m = [[2.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 4.0]];
+        let x = solve3(&m, &[3.0, 5.0, 5.0]).unwrap();
+        for (a, b) in x.iter().zip([1.0, 1.0, 1.0]) {
+            assert!((a - b).abs() < 1e-12, "{x:?}");
+        }
+        assert!(solve3(
+            &[[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 0.0, 1.0]],
+            &[1.0; 3]
+        )
+        .is_none());
+    }
+
+    #[test]
+    fn fit_learns_that_small_global_distance_means_arrived_and_respects_the_fpr() {
+        // Successes: cos 0.1-0.3; failures: cos 0.2-1.0 (overlapping), n_match uninformative.
+        let mut rng = Rng::new(5);
+        let mut s = Vec::new();
+        for _ in 0..400 {
+            s.push(sample(rng.index(6) as u32, rng.range_f32(0.1, 0.3), true));
+            for _ in 0..4 {
+                s.push(sample(rng.index(6) as u32, rng.range_f32(0.2, 1.0), false));
+            }
+        }
+        let m = fit(&s, 0.01).unwrap();
+        assert!(m.w_cos < -5.0, "{m:?}");
+        let q = quality(&s, |x| {
+            m.probability(x.n_match as usize, x.cos_dist) >= m.p_min
+        });
+        assert!(q.false_positive_rate <= 0.01 + 1e-9, "{q:?}");
+        assert!(q.recall > 0.2, "{q:?}");
+        // A looser FPR budget admits more.
+        let loose = fit(&s, 0.1).unwrap();
+        assert!(loose.p_min < m.p_min);
+        assert!(fit(&s[..1], 0.01).is_err());
+    }
+}
