@@ -61,7 +61,7 @@ pub fn collect<E: Extractor + ?Sized>(
     let mut obs = Features::boxed(w, h, d);
     let mut matches = MatchSet::default();
     let code = DescriptorCode::default_for(d);
-    let mut rng = Rng::new(mix_seed(seed, 0xa441_7a1));
+    let mut rng = Rng::new(mix_seed(seed, 0x0a44_17a1));
     let mut out = Vec::with_capacity(scenes.len() * goals_per_scene * views_per_goal);
     let mut id = seed.wrapping_mul(7_919);
     for scene in scenes {
