@@ -256,6 +256,33 @@ mod tests {
     }
 
     #[test]
+    fn collected_views_are_labelled_by_the_success_test_and_reproducible() {
+        use runtime::placeholder::PatchExtractor;
+        let scenes: Vec<Arc<Scene>> = crate::TRAIN_SCENE_SEEDS[..2]
+            .iter()
+            .map(|&s| Arc::new(Scene::generate(s)))
+            .collect();
+        let run = || {
+            let mut ex = PatchExtractor::new(160, 120);
+            collect(&mut ex, &scenes, 4, 10, 0.8, 9).unwrap()
+        };
+        let a = run();
+        assert_eq!(a.len(), 2 * 4 * 10);
+        for s in &a {
+            let want = (s.geodesic_m as f64) < crate::episode::SUCCESS_DISTANCE_M
+                && (s.yaw_err_deg as f64) < crate::episode::SUCCESS_YAW_DEG;
+            assert_eq!(s.success, want, "{s:?}");
+            assert!(s.geodesic_m.is_finite() && s.cos_dist.is_finite());
+        }
+        let pos = a.iter().filter(|s| s.success).count();
+        assert!(pos > 0 && pos < a.len(), "{pos} successes of {}", a.len());
+        let b = run();
+        assert!(a.iter().zip(&b).all(|(x, y)| x.n_match == y.n_match
+            && x.cos_dist == y.cos_dist
+            && x.success == y.success));
+    }
+
+    #[test]
     fn solve3_inverts_a_known_system() {
         let m = [[2.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 4.0]];
         let x = solve3(&m, &[3.0, 5.0, 5.0]).unwrap();
