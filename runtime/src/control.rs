@@ -14,8 +14,8 @@
 
 use crate::config::{ActionSelection, Config, OverrunPolicy};
 use crate::features::{
-    cosine_distance, fusion_weight, match_features, DescriptorCode, Features, MatchSet,
-    MAX_KEYPOINTS,
+    cosine_distance, fusion_weight_from_cos_dist, match_features, DescriptorCode, Features,
+    MatchSet, MAX_KEYPOINTS,
 };
 use crate::hal::{Camera, Clock, DriveBase, HalError};
 use crate::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
@@ -515,8 +515,8 @@ where
             &mut self.matches,
         );
         let n_match = self.matches.n_match();
-        let w_global = fusion_weight(&self.obs.global, &self.goal.global, n_match, MAX_KEYPOINTS);
         let cos_dist = cosine_distance(&self.obs.global, &self.goal.global);
+        let w_global = fusion_weight_from_cos_dist(cos_dist, n_match, MAX_KEYPOINTS);
         let t3 = self.clock.now();
         let mut output = PolicyOutput::default();
         let input = PolicyInput {

@@ -272,12 +272,18 @@ pub fn cosine_distance(a: &[f32], b: &[f32]) -> f32 {
 /// clamped to [0, 1] so the combination stays convex (cosine distance can exceed 1 for
 /// descriptors with negative entries). `w_local = 1 - w_global`.
 pub fn fusion_weight(g_obs: &[f32], g_goal: &[f32], n_match: usize, n_max: usize) -> f32 {
+    fusion_weight_from_cos_dist(cosine_distance(g_obs, g_goal), n_match, n_max)
+}
+
+/// [`fusion_weight`] from an already computed `cos_dist(g_obs, g_goal)` (the control loop
+/// also needs the distance itself, for the arrival check).
+pub fn fusion_weight_from_cos_dist(cos_dist: f32, n_match: usize, n_max: usize) -> f32 {
     let frac = if n_max == 0 {
         0.0
     } else {
         (n_match.min(n_max) as f32) / n_max as f32
     };
-    ((cosine_distance(g_obs, g_goal) + (1.0 - frac)) * 0.5).clamp(0.0, 1.0)
+    ((cos_dist + (1.0 - frac)) * 0.5).clamp(0.0, 1.0)
 }
 
 /// Constants of the paper's self-supervised reward (the paper does not publish them).
