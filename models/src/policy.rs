@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use runtime::onnx_policy::contract;
-use runtime::policy_arch::{names, PolicyArch};
+use runtime::policy_arch::{names, GlobalInput, PolicyArch};
 use tract_onnx::pb;
 
 use crate::onnx::{self, attr_int, GraphBuilder};
@@ -185,6 +185,7 @@ pub fn policy_model(
     name: &str,
     training: &str,
 ) -> Result<pb::ModelProto, ModelsError> {
+    arch.check().map_err(ModelsError::Config)?;
     check_weights(arch, w)?;
     let (h, g) = (arch.hidden, arch.global_dim);
     let (kp, d) = (
@@ -247,14 +248,45 @@ pub fn policy_model(
     );
 
     // Global branch.
-    let gg = wr.g.node(
-        "Concat",
-        &[IN_G_OBS, IN_G_GOAL],
-        vec![attr_int("axis", 1)],
-        None,
-    );
     let sc = wr.g.init_f32("gscale", &[1], &[arch.global_scale()]);
-    let gg = wr.g.node("Mul", &[&gg, &sc], vec![], None);
+    let gg = match arch.global_input {
+        GlobalInput::Concat => {
+            let gg = wr.g.node(
+                "Concat",
+                &[IN_G_OBS, IN_G_GOAL],
+                vec![attr_int("axis", 1)],
+                None,
+            );
+            wr.g.node("Mul", &[&gg, &sc], vec![], None)
+        }
+        GlobalInput::Similarity => {
+            // Per-cluster dot products: [1, G] -> [1, K, G/K] -> sum over the block -> * K.
+            let k = arch.global_clusters;
+            let blocks = wr.g.init_i64("blocks", &[-1, k as i64, (g / k) as i64]);
+            let kk = wr.g.init_f32("clusters", &[1], &[k as f32]);
+            let mut per_cluster = |a: &str, b: &str| -> String {
+                let p = wr.g.node("Mul", &[a, b], vec![], None);
+                let p = wr.g.node("Reshape", &[&p, &blocks], vec![], None);
+                let p = wr.g.node(
+                    "ReduceSum",
+                    &[&p, &ax2],
+                    vec![attr_int("keepdims", 0)],
+                    None,
+                );
+                wr.g.node("Mul", &[&p, &kk], vec![], None)
+            };
+            let sim = per_cluster(IN_G_OBS, IN_G_GOAL);
+            let no = per_cluster(IN_G_OBS, IN_G_OBS);
+            let ng = per_cluster(IN_G_GOAL, IN_G_GOAL);
+            let obs = wr.g.node("Mul", &[IN_G_OBS, &sc], vec![], None);
+            wr.g.node(
+                "Concat",
+                &[&obs, &sim, &no, &ng],
+                vec![attr_int("axis", 1)],
+                None,
+            )
+        }
+    };
     let xg = wr.linear(&gg, names::GLOBAL_FC_W, names::GLOBAL_FC_B);
     let xg = wr.relu(&xg);
 
@@ -311,11 +343,21 @@ pub fn policy_model(
         (META_NAME, name.to_string()),
         (META_GLOBAL_DIM, g.to_string()),
         (META_STATE_DIM, s.to_string()),
-        (META_VARIANT, arch.fusion.as_str().to_string()),
+        (META_VARIANT, variant_name(arch)),
         (META_TRAINING, training.to_string()),
+        (META_ACTION_SELECTION, "sample".to_string()),
     ]
     .map(|(k, v)| (k.to_string(), v));
     Ok(onnx::model("kprl-policy", wr.g, inputs, outputs, &meta))
+}
+
+/// `kprl.variant` metadata: the fusion variant, `+similarity` when the global branch is fed
+/// the per-cluster comparison.
+fn variant_name(arch: &PolicyArch) -> String {
+    match arch.global_input {
+        GlobalInput::Concat => arch.fusion.as_str().to_string(),
+        GlobalInput::Similarity => format!("{}+similarity", arch.fusion.as_str()),
+    }
 }
 
 /// Writes the f32 and int8 ONNX files of a checkpoint. Returns their paths.

@@ -60,6 +60,35 @@ impl Fusion {
     }
 }
 
+/// What the global branch's FC sees.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GlobalInput {
+    /// `[g_obs * s, g_goal * s]` (the paper's Siamese concatenation).
+    #[default]
+    Concat,
+    /// `[g_obs * s, K * <g_obs_k, g_goal_k>, K * |g_obs_k|^2, K * |g_goal_k|^2]` for the K
+    /// VLAD clusters k (blocks of `global_dim / K`): the per-cluster similarity of the two
+    /// views (their sum over k is `K * cos(g_obs, g_goal)`) and which clusters each view
+    /// has, instead of the goal's raw descriptor. A linear layer on the concatenation would
+    /// have to learn a product to compare the views; here the comparison is an input, and
+    /// it does not depend on what the training scenes look like.
+    Similarity,
+}
+
+impl GlobalInput {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GlobalInput::Concat => "concat",
+            GlobalInput::Similarity => "similarity",
+        }
+    }
+}
+
+fn default_global_clusters() -> usize {
+    32
+}
+
 /// Sizes and variant of one policy network.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyArch {
@@ -70,6 +99,12 @@ pub struct PolicyArch {
     /// Width of the branches, the GRUs and the fused vector.
     pub hidden: usize,
     pub fusion: Fusion,
+    /// Absent in files written before it existed: the concatenation.
+    #[serde(default)]
+    pub global_input: GlobalInput,
+    /// VLAD clusters K of the global descriptor (blocks for [`GlobalInput::Similarity`]).
+    #[serde(default = "default_global_clusters")]
+    pub global_clusters: usize,
 }
 
 impl PolicyArch {
@@ -79,6 +114,36 @@ impl PolicyArch {
             match_hidden: 64,
             hidden: 128,
             fusion,
+            global_input: GlobalInput::Concat,
+            global_clusters: default_global_clusters(),
+        }
+    }
+
+    /// The same network with the global branch fed `input`.
+    pub fn with_global_input(mut self, input: GlobalInput) -> Self {
+        self.global_input = input;
+        self
+    }
+
+    /// Why this architecture cannot be built, if it cannot.
+    pub fn check(&self) -> Result<(), String> {
+        if self.global_input == GlobalInput::Similarity
+            && (self.global_clusters == 0 || self.global_dim % self.global_clusters != 0)
+        {
+            return Err(format!(
+                "global input \"similarity\" needs the global descriptor size ({}) to be a \
+                 multiple of the cluster count ({})",
+                self.global_dim, self.global_clusters
+            ));
+        }
+        Ok(())
+    }
+
+    /// Width of the global FC's input.
+    pub fn global_in_dim(&self) -> usize {
+        match self.global_input {
+            GlobalInput::Concat => 2 * self.global_dim,
+            GlobalInput::Similarity => self.global_dim + 3 * self.global_clusters,
         }
     }
 
@@ -93,7 +158,7 @@ impl PolicyArch {
 
     /// Every weight tensor: name and shape `[out, in]` / `[out]`.
     pub fn tensors(&self) -> Vec<(&'static str, Vec<usize>)> {
-        let (m, h, g) = (self.match_hidden, self.hidden, self.global_dim);
+        let (m, h) = (self.match_hidden, self.hidden);
         let d = crate::features::MATCH_FEATURE_DIM;
         vec![
             (names::MATCH_FC1_W, vec![m, d]),
@@ -106,7 +171,7 @@ impl PolicyArch {
             (names::LOCAL_GRU_W_HH, vec![3 * h, h]),
             (names::LOCAL_GRU_B_IH, vec![3 * h]),
             (names::LOCAL_GRU_B_HH, vec![3 * h]),
-            (names::GLOBAL_FC_W, vec![h, 2 * g]),
+            (names::GLOBAL_FC_W, vec![h, self.global_in_dim()]),
             (names::GLOBAL_FC_B, vec![h]),
             (names::CORE_GRU_W_IH, vec![3 * h, h]),
             (names::CORE_GRU_W_HH, vec![3 * h, h]),

@@ -21,7 +21,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use runtime::features::RewardConfig;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
-use runtime::policy_arch::{Fusion, PolicyArch};
+use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
 use sim_backend::train::ppo::ExtractorFactory;
 use sim_backend::train::{EnvConfig, RewardKind, TrainConfig, Trainer, UpdateStats};
 use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
@@ -75,6 +75,15 @@ enum Variant {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
+enum GlobalInputArg {
+    /// [g_obs, g_goal] concatenated (the paper's Siamese input).
+    Concat,
+    /// g_obs plus the per-VLAD-cluster similarity of the two views and each view's cluster
+    /// occupancy (`runtime::policy_arch::GlobalInput::Similarity`).
+    Similarity,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
 enum Reward {
     /// w_match * delta n_match + 1[success] * r_success (the paper).
     SelfSupervised,
@@ -92,6 +101,13 @@ struct TrainArgs {
     resume: bool,
     #[arg(long, value_enum, default_value = "keypointrl")]
     variant: Variant,
+    /// What the global branch sees.
+    #[arg(long, value_enum, default_value = "concat")]
+    global_input: GlobalInputArg,
+    /// VLAD clusters of the extractor's global descriptor (`kprl-models build-xfeat
+    /// --vlad-k`), the blocks of `--global-input similarity`.
+    #[arg(long, default_value_t = 32)]
+    global_clusters: usize,
     /// Environment frames to train for.
     #[arg(long, default_value_t = 1_000_000)]
     frames: u64,
@@ -240,7 +256,14 @@ fn extractor_path(extractor: &Option<PathBuf>) -> Result<PathBuf> {
 fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
     let fusion = fusion_of(a.variant);
     TrainConfig {
-        arch: PolicyArch::new(global_dim, fusion),
+        arch: PolicyArch {
+            global_clusters: a.global_clusters,
+            ..PolicyArch::new(global_dim, fusion)
+        }
+        .with_global_input(match a.global_input {
+            GlobalInputArg::Concat => GlobalInput::Concat,
+            GlobalInputArg::Similarity => GlobalInput::Similarity,
+        }),
         extractor_upsample: a.extractor_upsample as usize,
         env: EnvConfig {
             reward: match a.reward {

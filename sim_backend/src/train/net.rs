@@ -7,7 +7,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor, Var, D};
 use runtime::features::{MATCH_FEATURE_DIM, MAX_KEYPOINTS};
-use runtime::policy_arch::{names, PolicyArch};
+use runtime::policy_arch::{names, GlobalInput, PolicyArch};
 
 use crate::rng::Rng;
 
@@ -91,6 +91,7 @@ impl Net {
     /// Fresh weights: PyTorch's default uniform(+-1/sqrt(fan_in)) for every layer, a small
     /// actor head (near-uniform initial policy). Deterministic in `seed`.
     pub fn new(arch: PolicyArch, seed: u64) -> CResult<Self> {
+        arch.check().map_err(candle_core::Error::Msg)?;
         let mut rng = Rng::new(seed);
         let mut vars = HashMap::new();
         for (name, shape) in arch.tensors() {
@@ -172,6 +173,28 @@ impl Net {
     }
 
     /// Runs the network over a sequence batch from state `h0` (`[B, 2H]`).
+    /// The global FC's input from `[g_obs, g_goal]` rows (`[n, 2G]`), per
+    /// [`PolicyArch::global_input`].
+    fn global_input(&self, globals: &Tensor) -> CResult<Tensor> {
+        let (g, s) = (self.arch.global_dim, self.arch.global_scale() as f64);
+        match self.arch.global_input {
+            GlobalInput::Concat => globals * s,
+            GlobalInput::Similarity => {
+                let n = globals.dim(0)?;
+                let k = self.arch.global_clusters;
+                let obs = globals.narrow(1, 0, g)?;
+                let goal = globals.narrow(1, g, g)?;
+                let per_cluster = |a: &Tensor, b: &Tensor| -> CResult<Tensor> {
+                    (a * b)?.reshape((n, k, g / k))?.sum(2)? * k as f64
+                };
+                let sim = per_cluster(&obs, &goal)?;
+                let no = per_cluster(&obs, &obs)?;
+                let ng = per_cluster(&goal, &goal)?;
+                Tensor::cat(&[&(obs * s)?, &sim, &no, &ng], 1)
+            }
+        }
+    }
+
     pub fn forward(&self, x: &SeqInput, h0: &Tensor) -> CResult<SeqOutput> {
         let (t_len, b) = (x.t_len, x.batch);
         let hid = self.arch.hidden;
@@ -194,7 +217,7 @@ impl Net {
             self.w(names::LOCAL_GRU_W_IH),
             self.w(names::LOCAL_GRU_B_IH),
         )?;
-        let gs = (&x.globals * self.arch.global_scale() as f64)?;
+        let gs = self.global_input(&x.globals)?;
         let xg = linear(&gs, self.w(names::GLOBAL_FC_W), self.w(names::GLOBAL_FC_B))?.relu()?;
         let (fa, fb) = self.arch.fusion.coefficients();
         let wv = ((&x.w_global * fa as f64)? + fb as f64)?; // [n, 1]
