@@ -239,6 +239,26 @@ fn default_run_uses_xfeat_and_the_shipped_policy() {
     assert!(so.contains("extractor  xfeat"), "{so}");
     assert!(so.contains("policy     keypointrl"), "{so}");
     assert!(!so.contains("PLACEHOLDER"), "{so}");
+    // `control.action_selection = "auto"`: the trained policy is sampled, as evaluated.
+    assert!(
+        so.contains("(actions sampled from its logits, seed 0)"),
+        "{so}"
+    );
+
+    // Asked for argmax, it gets argmax.
+    let cfg = write_config("greedy.toml", "[control]\naction_selection = \"greedy\"\n");
+    let o = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+        .args(["--backend", "sim", "--episodes", "1", "--max-steps", "5"])
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .expect("spawn kprl-run");
+    let so = stdout(&o);
+    assert!(o.status.success(), "{so}\n{}", stderr(&o));
+    assert!(
+        so.contains("policy     keypointrl (argmax actions)"),
+        "{so}"
+    );
 }
 
 #[test]

@@ -9,7 +9,7 @@
 use runtime::features::{MatchSet, MATCH_FEATURE_DIM, MAX_KEYPOINTS};
 use runtime::onnx_policy::{OnnxPolicy, PolicyLoadError};
 use runtime::policy::{Policy, PolicyInput, PolicyOutput};
-use runtime::policy_arch::{Fusion, PolicyArch};
+use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
 use sim_backend::rng::Rng;
 use sim_backend::train::{Net, SeqInput};
 use std::path::PathBuf;
@@ -159,8 +159,12 @@ fn spread(a: &[([f32; 3], f32)]) -> f32 {
 
 #[test]
 fn onnx_policy_matches_the_trainer_forward() {
-    for fusion in [Fusion::Paper, Fusion::GlobalOnly] {
-        let arch = PolicyArch::new(G, fusion);
+    for (fusion, input) in [
+        (Fusion::Paper, GlobalInput::Concat),
+        (Fusion::GlobalOnly, GlobalInput::Concat),
+        (Fusion::Paper, GlobalInput::Similarity),
+    ] {
+        let arch = PolicyArch::new(G, fusion).with_global_input(input);
         let mut net = Net::new(arch, 7).unwrap();
         // Larger weights than the init so the outputs vary visibly.
         for (_, v) in net.vars() {
@@ -168,7 +172,8 @@ fn onnx_policy_matches_the_trainer_forward() {
             v.set(&t).unwrap();
         }
         let _ = &mut net;
-        let (f32_file, int8_file) = export(&net, fusion.as_str());
+        let (f32_file, int8_file) =
+            export(&net, &format!("{}-{}", fusion.as_str(), input.as_str()));
         let steps = random_steps(3);
         let a = trainer_steps(&net, &steps);
         let s = trainer_sequence(&net, &steps);
@@ -293,4 +298,50 @@ fn policy_with_the_wrong_input_size_is_refused() {
     std::fs::write(&junk, b"not a model").unwrap();
     let e = OnnxPolicy::load(&junk, G).unwrap_err();
     assert!(e.to_string().contains("junk.onnx"), "{e}");
+}
+
+/// `control.action_selection = "auto"` asks the policy: an exported file says `sample` (and
+/// so does a file without the key, like the session-1..4 shipped ones), the metadata can
+/// ask for `greedy`, and anything else is refused at load naming the key.
+#[test]
+fn preferred_action_selection_comes_from_the_file() {
+    use runtime::config::ActionSelection;
+    use runtime::onnx_policy::contract::META_ACTION_SELECTION;
+    let net = Net::new(PolicyArch::new(G, Fusion::Paper), 6).unwrap();
+    let (f, _) = export(&net, "selection");
+    let p = OnnxPolicy::load(&f, G).unwrap();
+    assert_eq!(p.preferred_action_selection(), ActionSelection::Sample);
+
+    let st = tmp("selection.safetensors");
+    let w = models::policy::read_safetensors(&st).unwrap();
+    let with = |value: Option<&str>, name: &str| -> PathBuf {
+        let mut m = models::policy::policy_model(&net.arch, &w, false, "sel", "test").unwrap();
+        m.metadata_props.retain(|p| p.key != META_ACTION_SELECTION);
+        if let Some(v) = value {
+            m.metadata_props
+                .push(tract_onnx::pb::StringStringEntryProto {
+                    key: META_ACTION_SELECTION.into(),
+                    value: v.into(),
+                });
+        }
+        let path = tmp(name);
+        std::fs::write(&path, models::onnx::encode(&m)).unwrap();
+        path
+    };
+    let absent = OnnxPolicy::load(with(None, "sel_absent.onnx"), G).unwrap();
+    assert_eq!(absent.preferred_action_selection(), ActionSelection::Sample);
+    let greedy = OnnxPolicy::load(with(Some("greedy"), "sel_greedy.onnx"), G).unwrap();
+    assert_eq!(greedy.preferred_action_selection(), ActionSelection::Greedy);
+    let msg = OnnxPolicy::load(with(Some("softmax"), "sel_bad.onnx"), G)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains(META_ACTION_SELECTION) && msg.contains("softmax"),
+        "{msg}"
+    );
+    // The builtin servo is deterministic.
+    assert_eq!(
+        runtime::placeholder::ServoPolicy::default().preferred_action_selection(),
+        ActionSelection::Greedy
+    );
 }

@@ -23,6 +23,12 @@ pub enum OverrunPolicy {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ActionSelection {
+    /// What the policy asks for ([`crate::policy::Policy::preferred_action_selection`]):
+    /// `sample` for trained ONNX policies (they were trained and evaluated sampling; their
+    /// argmax can loop, e.g. the shipped policy succeeds in 0 of 240 held-out episodes
+    /// greedily, 41 sampled), unless the file's `kprl.action_selection` metadata says
+    /// otherwise; `greedy` for the deterministic builtin servo. The default.
+    Auto,
     /// Argmax of the logits (deterministic; ties to the lower action index).
     Greedy,
     /// Sample from softmax(logits) with a seeded generator (`control.action_seed`, reseeded
@@ -215,7 +221,7 @@ impl Default for ControlConfig {
             arrival: ArrivalRule::Logistic,
             arrival_min_matches: 15,
             arrival_logistic: crate::control::LogisticArrival::DEFAULT,
-            action_selection: ActionSelection::Greedy,
+            action_selection: ActionSelection::Auto,
             action_seed: 0,
         }
     }
@@ -469,11 +475,13 @@ fn range_i(p: &mut Vec<String>, key: &str, v: i64, lo: i64, hi: i64, unit: &str)
 #[cfg(test)]
 mod tests {
     #[test]
-    fn action_selection_parses_and_defaults_to_greedy() {
+    fn action_selection_parses_and_defaults_to_auto() {
         assert_eq!(
             Config::default().control.action_selection,
-            ActionSelection::Greedy
+            ActionSelection::Auto
         );
+        let c = Config::from_toml_str("[control]\naction_selection = \"greedy\"\n", "x").unwrap();
+        assert_eq!(c.control.action_selection, ActionSelection::Greedy);
         let c = Config::from_toml_str(
             "[control]\naction_selection = \"sample\"\naction_seed = 42\n",
             "x",

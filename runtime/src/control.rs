@@ -353,6 +353,10 @@ where
             });
         }
         let d = extractor.desc_dim();
+        let mut cfg = cfg;
+        if cfg.action_selection == ActionSelection::Auto {
+            cfg.action_selection = policy.preferred_action_selection();
+        }
         Ok(ControlLoop {
             code: DescriptorCode::default_for(d),
             frame: Frame::new(w, h),
@@ -371,6 +375,11 @@ where
             stats: LoopStats::new(),
             stop_requested,
         })
+    }
+
+    /// How logits become actions (`control.action_selection`, with `auto` resolved).
+    pub fn action_selection(&self) -> ActionSelection {
+        self.cfg.action_selection
     }
 
     /// Uses a fitted descriptor projection for the 3-d code (e.g. from the extractor file).
@@ -539,7 +548,8 @@ where
         self.stats.record(Stage::Work, t4.0 - t0.0);
 
         let action = match self.cfg.action_selection {
-            ActionSelection::Greedy => output.greedy_action(),
+            // `Auto` was resolved in `new`; a policy answering `Auto` gets argmax.
+            ActionSelection::Greedy | ActionSelection::Auto => output.greedy_action(),
             ActionSelection::Sample => {
                 self.sampler = splitmix64(self.sampler);
                 sample_action(&output.logits, self.sampler)

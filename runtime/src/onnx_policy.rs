@@ -15,6 +15,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::plan::SimpleState;
 use tract_onnx::tract_hir::infer::Factoid;
 
+use crate::config::ActionSelection;
 use crate::features::{MATCH_FEATURE_DIM, MAX_KEYPOINTS};
 use crate::onnx_extractor::{metadata_props, output_names};
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
@@ -57,6 +58,9 @@ pub mod contract {
     pub const META_STATE_DIM: &str = "kprl.state_dim";
     pub const META_VARIANT: &str = "kprl.variant";
     pub const META_TRAINING: &str = "kprl.training";
+    /// Optional: `"sample"` or `"greedy"`, what `control.action_selection = "auto"` uses;
+    /// absent means `"sample"` (a PPO policy is stochastic by training).
+    pub const META_ACTION_SELECTION: &str = "kprl.action_selection";
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -107,6 +111,8 @@ pub struct OnnxPolicy {
     name: String,
     global_dim: usize,
     state_dim: usize,
+    /// From `kprl.action_selection` (default sample).
+    preferred: ActionSelection,
     plan: TypedSimpleState,
     outputs: [usize; 3],
     /// Input tensors, allocated at load and overwritten in place every step.
@@ -172,6 +178,17 @@ impl OnnxPolicy {
             });
         }
 
+        let preferred = match meta(contract::META_ACTION_SELECTION).as_deref() {
+            None | Some("sample") => ActionSelection::Sample,
+            Some("greedy") => ActionSelection::Greedy,
+            Some(other) => {
+                return Err(PolicyLoadError::Metadata {
+                    path: p,
+                    key: contract::META_ACTION_SELECTION,
+                    msg: format!("{other:?}; allowed \"sample\" or \"greedy\""),
+                })
+            }
+        };
         let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
         for (index, name) in contract::INPUTS.iter().enumerate() {
             let found = inputs
@@ -260,6 +277,7 @@ impl OnnxPolicy {
             name: meta(contract::META_NAME).unwrap_or_else(|| "onnx-policy".into()),
             global_dim: g,
             state_dim: s,
+            preferred,
             plan,
             outputs,
             inputs,
@@ -302,6 +320,10 @@ impl Policy for OnnxPolicy {
 
     fn reset(&mut self) {
         self.state.iter_mut().for_each(|v| *v = 0.0);
+    }
+
+    fn preferred_action_selection(&self) -> ActionSelection {
+        self.preferred
     }
 
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {

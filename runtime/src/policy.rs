@@ -3,6 +3,7 @@
 //! The production policy is the KeypointRL network exported to ONNX and run by tract (issue:
 //! policy); it carries a recurrent hidden state, reset at the start of every episode.
 
+use crate::config::ActionSelection;
 use crate::features::MatchSet;
 use crate::msg::Action;
 
@@ -52,6 +53,11 @@ pub trait Policy {
     fn reset(&mut self);
     /// One step. Must not allocate.
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError>;
+    /// How this policy's logits should become actions when `control.action_selection =
+    /// "auto"`: greedy unless the policy says otherwise. Never `Auto`.
+    fn preferred_action_selection(&self) -> ActionSelection {
+        ActionSelection::Greedy
+    }
 }
 
 impl<T: Policy + ?Sized> Policy for Box<T> {
@@ -63,5 +69,8 @@ impl<T: Policy + ?Sized> Policy for Box<T> {
     }
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
         (**self).step(input, out)
+    }
+    fn preferred_action_selection(&self) -> ActionSelection {
+        (**self).preferred_action_selection()
     }
 }

@@ -365,6 +365,18 @@ fn overrun_name(p: OverrunPolicy) -> &'static str {
     }
 }
 
+/// The policy's name and how its actions are chosen, for the summary.
+fn policy_label(name: &str, sel: runtime::config::ActionSelection, cfg: &Config) -> String {
+    use runtime::config::ActionSelection as A;
+    match sel {
+        A::Sample => format!(
+            "{name} (actions sampled from its logits, seed {})",
+            cfg.control.action_seed
+        ),
+        A::Greedy | A::Auto => format!("{name} (argmax actions)"),
+    }
+}
+
 fn summary_for(
     backend: &str,
     world: &str,

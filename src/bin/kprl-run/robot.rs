@@ -1,6 +1,6 @@
 //! `--backend <can-interface>`: a real robot — ODrive axes on SocketCAN, a V4L2 camera.
 
-use crate::{check_can_interface, faulted, summary_for, Args};
+use crate::{check_can_interface, faulted, policy_label, summary_for, Args};
 use anyhow::anyhow;
 use kprl::exit::Failure;
 use kprl::robot_io::{load_goal_image, odrive_config};
@@ -150,7 +150,13 @@ pub fn run(
         eprintln!("kprl-run: warning: {iface}: shutting the drives down to IDLE failed: {e}");
     }
     let mut summary = summary_for(
-        iface, "robot", &ext_name, &pol_name, cfg, results, &lp.stats,
+        iface,
+        "robot",
+        &ext_name,
+        &policy_label(&pol_name, lp.action_selection(), cfg),
+        cfg,
+        results,
+        &lp.stats,
     );
     if let Some(m) = monitor {
         m.stop();

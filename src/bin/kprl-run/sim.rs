@@ -4,7 +4,7 @@
 //! `--via-can`) the simulated drive (`kprl::via_can`); the loop itself is the production
 //! loop. `--can-log` writes the in-process bus in candump log format.
 
-use crate::{faulted, summary_for, Args};
+use crate::{faulted, policy_label, summary_for, Args};
 use anyhow::Context as _;
 use drivers::inproc::InProcBus;
 use kprl::exit::Failure;
@@ -393,7 +393,13 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         "sim"
     };
     let mut summary = summary_for(
-        backend, &world, &ext_name, &pol_name, cfg, results, &lp.stats,
+        backend,
+        &world,
+        &ext_name,
+        &policy_label(&pol_name, lp.action_selection(), cfg),
+        cfg,
+        results,
+        &lp.stats,
     );
     if let (Some(r), Some(path)) = (rec, &args.record) {
         summary.recording = Some(RecordingSummary::from_result(path, r.finish()));
