@@ -295,3 +295,73 @@ fn self_stop_follows_the_configured_arrival_rule() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("arrival"), "{}", stderr(&o));
 }
+
+/// A malformed or wrong-contract extractor given by config is refused at start-up (exit 2,
+/// before any motion), naming the file and what is wrong: not ONNX at all, a file of the
+/// policy contract, and an XFeat file whose `heatmap` output was renamed.
+#[test]
+fn wrong_extractor_file_from_config_is_refused_at_start_up() {
+    let dir = std::env::temp_dir().join(format!("kprl-cli-ex-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let run = |file: &std::path::Path, name: &str| -> (Output, String) {
+        let cfg = write_config(
+            name,
+            &format!("[models]\nextractor = {:?}\n", file.display().to_string()),
+        );
+        let o = Command::new(env!("CARGO_BIN_EXE_kprl-run"))
+            .args(["--backend", "sim", "--episodes", "1"])
+            .arg("--config")
+            .arg(&cfg)
+            .output()
+            .expect("spawn kprl-run");
+        let se = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{}\n{se}", stdout(&o));
+        assert!(
+            !stdout(&o).contains("episode   0"),
+            "it ran: {}",
+            stdout(&o)
+        );
+        (o, se)
+    };
+
+    let junk = dir.join("junk.onnx");
+    std::fs::write(&junk, b"not a protobuf \xff\xff\xff").unwrap();
+    let (_, se) = run(&junk, "junk.toml");
+    assert!(
+        se.contains("models.extractor") && se.contains("junk.onnx") && se.contains("ONNX"),
+        "{se}"
+    );
+
+    let policy = kprl::xfeat_files::repo_root().join("models/policy/keypointrl.onnx");
+    let (_, se) = run(&policy, "policy.toml");
+    assert!(
+        se.contains("kprl.contract") && se.contains("kprl-extractor"),
+        "{se}"
+    );
+
+    let Ok((xfeat, _)) = kprl::xfeat_files::ensure_xfeat(&kprl::xfeat_files::repo_root()) else {
+        eprintln!("SKIPPED (renamed output): the XFeat wheel could not be fetched here");
+        return;
+    };
+    let mut m = models::onnx::decode(&std::fs::read(&xfeat).unwrap()).unwrap();
+    let g = m.graph.as_mut().unwrap();
+    for n in &mut g.node {
+        for o in &mut n.output {
+            if o == "heatmap" {
+                *o = "reliability".into();
+            }
+        }
+    }
+    for o in &mut g.output {
+        if o.name == "heatmap" {
+            o.name = "reliability".into();
+        }
+    }
+    let renamed = dir.join("renamed.onnx");
+    std::fs::write(&renamed, models::onnx::encode(&m)).unwrap();
+    let (_, se) = run(&renamed, "renamed.toml");
+    assert!(
+        se.contains("heatmap") && se.contains("renamed.onnx"),
+        "{se}"
+    );
+}

@@ -205,3 +205,8 @@ pub fn model(
 pub fn encode(m: &pb::ModelProto) -> Vec<u8> {
     m.encode_to_vec()
 }
+
+/// Parses an ONNX file's bytes (to edit a generated model, e.g. in tests).
+pub fn decode(bytes: &[u8]) -> Result<pb::ModelProto, prost::DecodeError> {
+    pb::ModelProto::decode(bytes)
+}
