@@ -128,7 +128,7 @@ impl PolicyArch {
     /// Why this architecture cannot be built, if it cannot.
     pub fn check(&self) -> Result<(), String> {
         if self.global_input == GlobalInput::Similarity
-            && (self.global_clusters == 0 || self.global_dim % self.global_clusters != 0)
+            && (self.global_clusters == 0 || !self.global_dim.is_multiple_of(self.global_clusters))
         {
             return Err(format!(
                 "global input \"similarity\" needs the global descriptor size ({}) to be a \
