@@ -145,6 +145,10 @@ struct TrainArgs {
     /// Episode step limit during training.
     #[arg(long, default_value_t = 500)]
     max_steps: u32,
+    /// Lowe ratio of the environments' matcher; a policy trained with another ratio than the
+    /// default 0.8 must be run with the same `control.match_ratio`.
+    #[arg(long, default_value_t = runtime::features::DEFAULT_RATIO)]
+    match_ratio: f32,
     #[arg(long, default_value_t = 0.01)]
     ent_coef: f32,
     /// Extractor ONNX file the environments observe through (default: the generated XFeat).
@@ -275,7 +279,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
                 r_success: a.r_success,
             },
             max_steps: a.max_steps,
-            match_ratio: runtime::features::DEFAULT_RATIO,
+            match_ratio: a.match_ratio,
         },
         seed: a.seed,
         frames: a.frames,
@@ -490,6 +494,12 @@ fn probe(p: ProbeArgs) -> Result<()> {
 fn train(a: TrainArgs) -> Result<()> {
     if a.workers == 0 || a.envs_per_worker == 0 || a.rollout == 0 {
         bail!("--workers, --envs-per-worker and --rollout must be at least 1");
+    }
+    if !(a.match_ratio > 0.0 && a.match_ratio <= 1.0) {
+        bail!(
+            "--match-ratio {} is out of range: allowed (0, 1] (1 = no ratio test)",
+            a.match_ratio
+        );
     }
     let (ex_path, global_dim, scenes, factory) =
         environments(&a.extractor, a.extractor_upsample as usize)?;
