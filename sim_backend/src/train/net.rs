@@ -172,7 +172,6 @@ impl Net {
         Tensor::zeros((batch, self.arch.state_dim()), DType::F32, &Device::Cpu)
     }
 
-    /// Runs the network over a sequence batch from state `h0` (`[B, 2H]`).
     /// The global FC's input from `[g_obs, g_goal]` rows (`[n, 2G]`), per
     /// [`PolicyArch::global_input`].
     fn global_input(&self, globals: &Tensor) -> CResult<Tensor> {
@@ -195,6 +194,7 @@ impl Net {
         }
     }
 
+    /// Runs the network over a sequence batch from state `h0` (`[B, 2H]`).
     pub fn forward(&self, x: &SeqInput, h0: &Tensor) -> CResult<SeqOutput> {
         let (t_len, b) = (x.t_len, x.batch);
         let hid = self.arch.hidden;

@@ -377,11 +377,14 @@ fn policy_label(name: &str, sel: runtime::config::ActionSelection, cfg: &Config)
     }
 }
 
+/// `selection`: how the loop chose actions (`ControlLoop::action_selection`, `auto` resolved).
+#[allow(clippy::too_many_arguments)]
 fn summary_for(
     backend: &str,
     world: &str,
     extractor: &str,
     policy: &str,
+    selection: runtime::config::ActionSelection,
     cfg: &Config,
     episodes: Vec<EpisodeResult>,
     stats: &runtime::stats::LoopStats,
@@ -390,7 +393,7 @@ fn summary_for(
         backend,
         world,
         extractor,
-        policy,
+        &policy_label(policy, selection, cfg),
         cfg.control.latency_ms,
         overrun_name(cfg.control.overrun_policy),
         episodes,

@@ -1,6 +1,6 @@
 //! `--backend <can-interface>`: a real robot — ODrive axes on SocketCAN, a V4L2 camera.
 
-use crate::{check_can_interface, faulted, policy_label, summary_for, Args};
+use crate::{check_can_interface, faulted, summary_for, Args};
 use anyhow::anyhow;
 use kprl::exit::Failure;
 use kprl::robot_io::{load_goal_image, odrive_config};
@@ -153,7 +153,8 @@ pub fn run(
         iface,
         "robot",
         &ext_name,
-        &policy_label(&pol_name, lp.action_selection(), cfg),
+        &pol_name,
+        lp.action_selection(),
         cfg,
         results,
         &lp.stats,

@@ -4,7 +4,7 @@
 //! `--via-can`) the simulated drive (`kprl::via_can`); the loop itself is the production
 //! loop. `--can-log` writes the in-process bus in candump log format.
 
-use crate::{faulted, policy_label, summary_for, Args};
+use crate::{faulted, summary_for, Args};
 use anyhow::Context as _;
 use drivers::inproc::InProcBus;
 use kprl::exit::Failure;
@@ -396,7 +396,8 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
         backend,
         &world,
         &ext_name,
-        &policy_label(&pol_name, lp.action_selection(), cfg),
+        &pol_name,
+        lp.action_selection(),
         cfg,
         results,
         &lp.stats,
