@@ -65,6 +65,7 @@ pub fn build_extractor(cfg: &Config) -> Result<Box<dyn Extractor>> {
     let shown = path.display().to_string();
     let ex_cfg = OnnxExtractorConfig {
         upsample: cfg.models.extractor_upsample as usize,
+        max_keypoints: cfg.models.keypoints as usize,
         ..Default::default()
     };
     let ex = OnnxExtractor::load(&path, &ex_cfg)

@@ -24,6 +24,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
     TrainConfig {
         arch: PolicyArch::new(gdim, Fusion::Paper),
         extractor_upsample: 1,
+        keypoints: 48,
         env: EnvConfig {
             reward: RewardKind::SelfSupervised,
             reward_cfg: RewardConfig {

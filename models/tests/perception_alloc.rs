@@ -50,8 +50,16 @@ fn lcg(s: &mut u64) -> f32 {
     ((*s >> 40) as f32) / (1u64 << 24) as f32
 }
 
+/// At the paper's 48 keypoints and at `models.keypoints = 256` (the matcher then keeps the
+/// 48 most distinctive matches).
 #[test]
 fn post_processing_and_matching_do_not_allocate() {
+    for max_keypoints in [48, runtime::features::MAX_DETECT] {
+        post_process_and_match_without_allocating(max_keypoints);
+    }
+}
+
+fn post_process_and_match_without_allocating(max_keypoints: usize) {
     let (w, h, d) = (160usize, 120usize, 64usize);
     let n = (w / 8) * (h / 8);
     let mut s = 1u64;
@@ -64,7 +72,11 @@ fn post_processing_and_matching_do_not_allocate() {
             (logits, heat, feats)
         })
         .collect();
-    let mut pp = PostProcess::new(w, h, d, OnnxExtractorConfig::default()).unwrap();
+    let cfg = OnnxExtractorConfig {
+        max_keypoints,
+        ..Default::default()
+    };
+    let mut pp = PostProcess::new(w, h, d, cfg).unwrap();
     let mut a = Features::boxed(w as u32, h as u32, d);
     let mut b = Features::boxed(w as u32, h as u32, d);
     let code = DescriptorCode::default_for(d);
@@ -77,7 +89,11 @@ fn post_processing_and_matching_do_not_allocate() {
         match_features(a, b, &code, DEFAULT_RATIO, m);
     };
     step(&mut pp, &mut a, &mut b, &mut m); // warm-up
-    assert_eq!(a.keypoints.len(), 48);
+    if max_keypoints == 48 {
+        assert_eq!(a.keypoints.len(), 48);
+    } else {
+        assert!(a.keypoints.len() > 48, "{} keypoints", a.keypoints.len());
+    }
     let before = allocs();
     let t0 = std::time::Instant::now();
     for _ in 0..1000 {
@@ -85,10 +101,13 @@ fn post_processing_and_matching_do_not_allocate() {
     }
     let dt = t0.elapsed().as_secs_f64() * 1e3 / 1000.0;
     let allocs = allocs() - before;
-    println!("post-process x2 + match: {dt:.3} ms per step (random outputs, many peaks)");
+    println!(
+        "post-process x2 + match, {} keypoints: {dt:.3} ms per step (random outputs, many peaks)",
+        a.keypoints.len()
+    );
     assert_eq!(
         allocs, 0,
-        "{allocs} allocations in 1000 post-process + match steps"
+        "{allocs} allocations in 1000 post-process + match steps ({max_keypoints} keypoints)"
     );
 }
 

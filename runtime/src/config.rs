@@ -132,6 +132,11 @@ pub struct ModelsConfig {
     /// frame size. 2 with a 320x240 file (`kprl-models build-xfeat --width 320 --height
     /// 240`) meets issue 4's reprojection criterion, for about 4x the extraction time.
     pub extractor_upsample: i64,
+    /// Keypoints an ONNX extractor keeps per image (1 ..= `features::MAX_DETECT` = 256).
+    /// The paper's 48 is the default; more find more matches at range, and the matcher
+    /// keeps the 48 most distinctive, so the policy's input stays 48 rows. A policy runs
+    /// with the value it was trained with (`kprl-train --keypoints`).
+    pub keypoints: i64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -205,6 +210,7 @@ impl Default for ModelsConfig {
             input_width: 160,
             input_height: 120,
             extractor_upsample: 1,
+            keypoints: crate::features::MAX_KEYPOINTS as i64,
         }
     }
 }
@@ -368,6 +374,14 @@ impl Config {
             m.extractor_upsample,
             1,
             4,
+            "",
+        );
+        range_i(
+            &mut p,
+            "models.keypoints",
+            m.keypoints,
+            1,
+            crate::features::MAX_DETECT as i64,
             "",
         );
         for (key, v) in [
@@ -562,6 +576,24 @@ mod tests {
             msg.contains("models.input_width = 100 must be a multiple of 8"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn keypoints_is_range_checked() {
+        assert_eq!(Config::default().models.keypoints, 48);
+        let c = Config::from_toml_str("[models]\nkeypoints = 256\n", "x").unwrap();
+        assert_eq!(c.models.keypoints, 256);
+        for bad in ["0", "257"] {
+            let msg = Config::from_toml_str(&format!("[models]\nkeypoints = {bad}\n"), "x")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                msg.contains(&format!(
+                    "models.keypoints = {bad} is out of range: allowed 1 ..= 256"
+                )),
+                "{msg}"
+            );
+        }
     }
 
     #[test]

@@ -10,8 +10,13 @@
 
 use heapless::Vec as HVec;
 
-/// Keypoints per image (the paper's n_keypoints = n_max).
+/// Matches the policy sees per step, and the default keypoints per image (the paper's
+/// n_keypoints = n_max = 48).
 pub const MAX_KEYPOINTS: usize = 48;
+/// Most keypoints an extractor may detect per image (`models.keypoints`). Detecting more
+/// than the policy's [`MAX_KEYPOINTS`] rows finds more matches at range; the matcher then
+/// keeps the [`MAX_KEYPOINTS`] most distinctive ones, so n_match and n_max stay the paper's.
+pub const MAX_DETECT: usize = 256;
 /// Largest local-descriptor size supported (XFeat: 64).
 pub const MAX_DESC_DIM: usize = 64;
 /// Largest global-descriptor size supported (e.g. VLAD K=64 x 64, or a PCA'd version).
@@ -53,7 +58,7 @@ pub struct Features {
     pub width: u32,
     pub height: u32,
     pub desc_dim: usize,
-    pub keypoints: HVec<Keypoint, MAX_KEYPOINTS>,
+    pub keypoints: HVec<Keypoint, MAX_DETECT>,
     /// L2-normalised global descriptor.
     pub global: HVec<f32, MAX_GLOBAL_DIM>,
 }
@@ -132,8 +137,8 @@ impl DescriptorCode {
 /// One match: indices into the observation's and the goal's keypoints.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MatchPair {
-    pub obs: u8,
-    pub goal: u8,
+    pub obs: u16,
+    pub goal: u16,
 }
 
 /// The matches of one step as the policy consumes them: up to [`MAX_KEYPOINTS`] rows of the
@@ -167,7 +172,9 @@ fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Mutual nearest neighbour on L2 descriptor distance, with Lowe's ratio test applied in
-/// both directions (best / second-best distance < `ratio`). Fills `out.pairs` only.
+/// both directions (best / second-best distance < `ratio`). Fills `out.pairs` only: at most
+/// [`MAX_KEYPOINTS`] pairs; when more pass (more than 48 keypoints detected), the ones with
+/// the lowest best / second-best ratio are kept. Ordered by observation index.
 pub fn mutual_nn_matches(obs: &Features, goal: &Features, ratio: f32, out: &mut MatchSet) {
     out.pairs.clear();
     let d = obs.desc_dim.min(goal.desc_dim);
@@ -176,49 +183,54 @@ pub fn mutual_nn_matches(obs: &Features, goal: &Features, ratio: f32, out: &mut 
     if no == 0 || ng == 0 {
         return;
     }
-    // Distance matrix on the stack: 48 x 48 f32 = 9 KB.
-    let mut dist = [[0.0f32; MAX_KEYPOINTS]; MAX_KEYPOINTS];
+    // One pass over all pairs keeps the two best distances of every row (observation
+    // keypoint) and every column (goal keypoint): O(n) memory instead of the n x n matrix
+    // (256 x 256 f32 would be 256 KB of stack). Same order and ties as a row/column scan.
+    let mut row = [(0u16, f32::INFINITY, f32::INFINITY); MAX_DETECT];
+    let mut col = [(0u16, f32::INFINITY, f32::INFINITY); MAX_DETECT];
     for (i, ko) in obs.keypoints.iter().enumerate() {
+        let r = &mut row[i];
         for (j, kg) in goal.keypoints.iter().enumerate() {
-            dist[i][j] = sq_dist(&ko.desc[..d], &kg.desc[..d]);
+            let v = sq_dist(&ko.desc[..d], &kg.desc[..d]);
+            push_best_two(r, j as u16, v);
+            push_best_two(&mut col[j], i as u16, v);
         }
     }
     let r2 = ratio * ratio; // distances are squared
-    let mut best_goal_for_obs = [u8::MAX; MAX_KEYPOINTS];
-    for (i, best) in best_goal_for_obs.iter_mut().enumerate().take(no) {
-        let (b, b1, b2) = best_two(dist[i][..ng].iter().copied());
-        if ng == 1 || b1 < r2 * b2 {
-            *best = b as u8;
+                            // (best / second-best of the goal keypoint's column, obs, goal) of every mutual match.
+    let mut found: HVec<(f32, u16, u16), MAX_DETECT> = HVec::new();
+    for (j, &(b, b1, b2)) in col.iter().enumerate().take(ng) {
+        let col_passes = no == 1 || b1 < r2 * b2;
+        let (rb, rb1, rb2) = row[b as usize];
+        let row_passes = ng == 1 || rb1 < r2 * rb2;
+        if col_passes && row_passes && rb as usize == j {
+            let q = if b2 > 0.0 { b1 / b2 } else { 0.0 };
+            let _ = found.push((q, b, j as u16));
         }
     }
-    for j in 0..ng {
-        let (b, b1, b2) = best_two(dist[..no].iter().map(|row| row[j]));
-        let passes = no == 1 || b1 < r2 * b2;
-        if passes && best_goal_for_obs[b] as usize == j {
-            let _ = out.pairs.push(MatchPair {
-                obs: b as u8,
-                goal: j as u8,
-            });
-        }
+    if found.len() > MAX_KEYPOINTS {
+        // Most distinctive first; the goal index breaks ties so the result is deterministic.
+        found.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
+        found.truncate(MAX_KEYPOINTS);
+    }
+    for &(_, o, g) in &found {
+        let _ = out.pairs.push(MatchPair { obs: o, goal: g });
     }
     // Order by observation index so the rows are deterministic.
     out.pairs.sort_unstable_by_key(|p| p.obs);
 }
 
-/// (argmin, min, second min) of a sequence.
+/// Folds distance `v` of index `i` into a running (argmin, min, second min), first
+/// minimum winning ties.
 #[inline]
-fn best_two(it: impl Iterator<Item = f32>) -> (usize, f32, f32) {
-    let (mut bi, mut b1, mut b2) = (0, f32::INFINITY, f32::INFINITY);
-    for (i, v) in it.enumerate() {
-        if v < b1 {
-            b2 = b1;
-            b1 = v;
-            bi = i;
-        } else if v < b2 {
-            b2 = v;
-        }
+fn push_best_two(acc: &mut (u16, f32, f32), i: u16, v: f32) {
+    if v < acc.1 {
+        acc.2 = acc.1;
+        acc.1 = v;
+        acc.0 = i;
+    } else if v < acc.2 {
+        acc.2 = v;
     }
-    (bi, b1, b2)
 }
 
 /// Matches `obs` against `goal` and fills the paper's 8-d rows:
@@ -324,6 +336,145 @@ mod tests {
             f.keypoints.push(k).unwrap();
         }
         f
+    }
+
+    /// The matcher before `models.keypoints` (full distance matrix, row then column scans),
+    /// kept as the reference: for up to 48 keypoints the one-pass matcher must agree.
+    fn reference_matches(obs: &Features, goal: &Features, ratio: f32) -> Vec<MatchPair> {
+        let d = obs.desc_dim.min(goal.desc_dim);
+        let (no, ng) = (obs.keypoints.len(), goal.keypoints.len());
+        let dist: Vec<Vec<f32>> = obs
+            .keypoints
+            .iter()
+            .map(|a| {
+                let row = goal.keypoints.iter();
+                row.map(|b| sq_dist(&a.desc[..d], &b.desc[..d])).collect()
+            })
+            .collect();
+        let best = |v: &mut dyn Iterator<Item = f32>| {
+            let mut acc = (0u16, f32::INFINITY, f32::INFINITY);
+            for (i, x) in v.enumerate() {
+                push_best_two(&mut acc, i as u16, x);
+            }
+            acc
+        };
+        let r2 = ratio * ratio;
+        let mut out = Vec::new();
+        for j in 0..ng {
+            let (b, b1, b2) = best(&mut dist.iter().map(|r| r[j]));
+            let (rb, rb1, rb2) = best(&mut dist[b as usize].iter().copied());
+            let col_ok = no == 1 || b1 < r2 * b2;
+            let row_ok = ng == 1 || rb1 < r2 * rb2;
+            if col_ok && row_ok && rb as usize == j {
+                out.push(MatchPair {
+                    obs: b,
+                    goal: j as u16,
+                });
+            }
+        }
+        out.sort_by_key(|p| p.obs);
+        out
+    }
+
+    /// Random unit descriptors; `shared` of the goal's are noisy copies of the observation's.
+    fn random_pair(
+        n_obs: usize,
+        n_goal: usize,
+        shared: usize,
+        seed: u64,
+    ) -> (Box<Features>, Box<Features>) {
+        let mut s = seed;
+        let mut rnd = move || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32) / (1u64 << 24) as f32 - 0.5
+        };
+        let mut make = |n: usize, src: Option<&Features>| {
+            let mut f = Features::boxed(160, 120, 16);
+            for i in 0..n {
+                let mut k = Keypoint {
+                    x: i as f32,
+                    y: 0.0,
+                    score: 0.5,
+                    ..Default::default()
+                };
+                for v in k.desc[..16].iter_mut() {
+                    *v = rnd();
+                }
+                if let Some(src) = src.filter(|s| i < shared && i < s.keypoints.len()) {
+                    for (v, o) in k.desc[..16].iter_mut().zip(&src.keypoints[i].desc[..16]) {
+                        *v = o + 0.05 * *v;
+                    }
+                }
+                let norm = k.desc[..16].iter().map(|v| v * v).sum::<f32>().sqrt();
+                k.desc[..16].iter_mut().for_each(|v| *v /= norm);
+                f.keypoints.push(k).unwrap();
+            }
+            f
+        };
+        let obs = make(n_obs, None);
+        let goal = make(n_goal, Some(&obs));
+        (obs, goal)
+    }
+
+    #[test]
+    fn one_pass_matcher_equals_the_full_matrix_reference() {
+        for (seed, (no, ng, shared)) in [
+            (1, 48, 30),
+            (30, 48, 20),
+            (48, 12, 12),
+            (1, 1, 1),
+            (5, 7, 0),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (obs, goal) = random_pair(no, ng, shared, seed as u64 + 1);
+            for ratio in [0.8, 0.95, 1.0] {
+                let mut m = MatchSet::default();
+                mutual_nn_matches(&obs, &goal, ratio, &mut m);
+                let want = reference_matches(&obs, &goal, ratio);
+                assert_eq!(
+                    m.pairs.as_slice(),
+                    want.as_slice(),
+                    "{no}x{ng} ratio {ratio}"
+                );
+            }
+        }
+    }
+
+    /// With 256 keypoints per image and 200 true pairs, all 200 pass, and the 48 kept are the
+    /// most distinctive of them (lowest best / second-best ratio), in observation order.
+    #[test]
+    fn more_than_48_matches_keep_the_48_most_distinctive() {
+        let (obs, goal) = random_pair(MAX_DETECT, MAX_DETECT, 200, 7);
+        let all = reference_matches(&obs, &goal, DEFAULT_RATIO);
+        assert!(all.len() > MAX_KEYPOINTS, "{} matches", all.len());
+        let mut m = MatchSet::default();
+        let code = DescriptorCode::default_for(16);
+        match_features(&obs, &goal, &code, DEFAULT_RATIO, &mut m);
+        assert_eq!(m.n_match(), MAX_KEYPOINTS);
+        assert!(m.pairs.windows(2).all(|w| w[0].obs < w[1].obs));
+        assert!(m.pairs.iter().all(|p| all.contains(p)));
+        // The ratio of the goal column: every kept pair is at least as distinctive as
+        // every dropped one.
+        let ratio_of = |p: &MatchPair| {
+            let g = &goal.keypoints[p.goal as usize].desc[..16];
+            let mut acc = (0u16, f32::INFINITY, f32::INFINITY);
+            for (i, k) in obs.keypoints.iter().enumerate() {
+                push_best_two(&mut acc, i as u16, sq_dist(&k.desc[..16], g));
+            }
+            acc.1 / acc.2
+        };
+        let worst_kept = m.pairs.iter().map(ratio_of).fold(0.0f32, f32::max);
+        let best_dropped = all
+            .iter()
+            .filter(|p| !m.pairs.contains(p))
+            .map(ratio_of)
+            .fold(f32::INFINITY, f32::min);
+        assert!(worst_kept <= best_dropped, "{worst_kept} > {best_dropped}");
+        assert!(m.mask.iter().all(|&v| v == 1.0));
     }
 
     #[test]

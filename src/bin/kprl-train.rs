@@ -158,6 +158,11 @@ struct TrainArgs {
     /// this many times the camera frame (e.g. 2 with `xfeat_320x240.onnx` for 160x120).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
     extractor_upsample: u8,
+    /// Keypoints the extractor keeps per image, as the runtime's `models.keypoints` (the
+    /// paper's 48 by default; the matcher keeps the 48 most distinctive matches).
+    #[arg(long, default_value_t = runtime::features::MAX_KEYPOINTS as u16,
+          value_parser = clap::value_parser!(u16).range(1..=runtime::features::MAX_DETECT as i64))]
+    keypoints: u16,
     /// Save a checkpoint every N updates.
     #[arg(long, default_value_t = 5)]
     checkpoint_every: u64,
@@ -205,6 +210,11 @@ struct ExtractorArgs {
     /// Detection scale (see the training options).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
     extractor_upsample: u8,
+    /// Keypoints the extractor keeps per image, as the runtime's `models.keypoints` (the
+    /// paper's 48 by default; the matcher keeps the 48 most distinctive matches).
+    #[arg(long, default_value_t = runtime::features::MAX_KEYPOINTS as u16,
+          value_parser = clap::value_parser!(u16).range(1..=runtime::features::MAX_DETECT as i64))]
+    keypoints: u16,
 }
 
 #[derive(clap::Args)]
@@ -223,6 +233,11 @@ struct ArrivalArgs {
     match_ratio: f32,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Also match every view against the goal view's centre zoomed by this factor (> 1,
+    /// repeatable): how far the matcher would reach if it searched the goal at several
+    /// scales (a research measurement; the runtime matches the plain goal view).
+    #[arg(long)]
+    goal_zoom: Vec<f32>,
     #[command(flatten)]
     ex: ExtractorArgs,
     /// Also write the fitted model, its quality and every sample as JSON here.
@@ -269,6 +284,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
             GlobalInputArg::Similarity => GlobalInput::Similarity,
         }),
         extractor_upsample: a.extractor_upsample as usize,
+        keypoints: a.keypoints as usize,
         env: EnvConfig {
             reward: match a.reward {
                 Reward::SelfSupervised => RewardKind::SelfSupervised,
@@ -308,10 +324,12 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
 fn environments(
     extractor: &Option<PathBuf>,
     upsample: usize,
+    keypoints: u16,
 ) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
     let ex_path = extractor_path(extractor)?;
     let ecfg = OnnxExtractorConfig {
         upsample,
+        max_keypoints: keypoints as usize,
         ..OnnxExtractorConfig::default()
     };
     let probe = OnnxExtractor::load(&ex_path, &ecfg)
@@ -354,8 +372,18 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
     if !(a.match_ratio > 0.0 && a.match_ratio <= 1.0) {
         bail!("--match-ratio must be in (0, 1]");
     }
-    let (ex_path, _, scenes, factory) =
-        environments(&a.ex.extractor, a.ex.extractor_upsample as usize)?;
+    if let Some(z) = a
+        .goal_zoom
+        .iter()
+        .find(|z| !(z.is_finite() && **z > 1.0 && **z <= 8.0))
+    {
+        bail!("--goal-zoom {z}: must be in (1, 8]");
+    }
+    let (ex_path, _, scenes, factory) = environments(
+        &a.ex.extractor,
+        a.ex.extractor_upsample as usize,
+        a.ex.keypoints,
+    )?;
     let mut ex = factory().map_err(anyhow::Error::msg)?;
     let t0 = std::time::Instant::now();
     let samples = collect(
@@ -364,6 +392,7 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         a.goals_per_scene,
         a.views_per_goal,
         a.match_ratio,
+        &a.goal_zoom,
         a.seed,
     )
     .map_err(anyhow::Error::msg)?;
@@ -388,6 +417,11 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         rule15.precision, rule15.recall, rule15.false_positive_rate
     );
     println!(
+        "\ngoal signal by distance and heading error ({} keypoints per image):\n{}\n",
+        a.ex.keypoints,
+        sim_backend::train::arrival::signal_by_distance(&samples)
+    );
+    println!(
         "[control]\narrival = \"logistic\"\narrival_logistic = {{ bias = {}, w_match = {}, w_cos = {}, p_min = {} }}",
         model.bias, model.w_match, model.w_cos, model.p_min
     );
@@ -395,6 +429,7 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         let doc = serde_json::json!({
             "extractor": ex_path.display().to_string(),
             "extractor_upsample": a.ex.extractor_upsample,
+            "keypoints": a.ex.keypoints,
             "max_fpr": a.max_fpr,
             "match_ratio": a.match_ratio,
             "seed": a.seed,
@@ -414,13 +449,17 @@ fn probe(p: ProbeArgs) -> Result<()> {
     if p.chunks == 0 || p.val_chunks == 0 || p.epochs == 0 || p.batch_envs == 0 {
         bail!("--chunks, --val-chunks, --epochs and --batch-envs must be at least 1");
     }
-    let (ex_path, global_dim, scenes, factory) =
-        environments(&p.ex.extractor, p.ex.extractor_upsample as usize)?;
+    let (ex_path, global_dim, scenes, factory) = environments(
+        &p.ex.extractor,
+        p.ex.extractor_upsample as usize,
+        p.ex.keypoints,
+    )?;
     // The default training settings (rollout 128, 8 environments), with this seed.
     let args = Cli::parse_from(["kprl-train", "--seed", &p.seed.to_string()]).train;
     let mut cfg = config_from_args(&args, global_dim);
     cfg.env.max_steps = p.max_steps;
     cfg.extractor_upsample = p.ex.extractor_upsample as usize;
+    cfg.keypoints = p.ex.keypoints as usize;
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut trainer =
         Trainer::new(cfg.clone(), scenes, factory, None).map_err(anyhow::Error::msg)?;
@@ -502,7 +541,7 @@ fn train(a: TrainArgs) -> Result<()> {
         );
     }
     let (ex_path, global_dim, scenes, factory) =
-        environments(&a.extractor, a.extractor_upsample as usize)?;
+        environments(&a.extractor, a.extractor_upsample as usize, a.keypoints)?;
     let resume = a.resume && a.out.join("train_state.json").exists();
     let cfg = if resume {
         let p = a.out.join("train_config.json");

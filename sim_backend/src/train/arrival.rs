@@ -35,6 +35,39 @@ pub struct ArrivalSample {
     pub geodesic_m: f32,
     /// |yaw - goal yaw|, degrees.
     pub yaw_err_deg: f32,
+    /// Most matches against any zoomed goal view (`collect`'s `goal_zooms`; 0 without).
+    #[serde(default)]
+    pub n_match_zoomed: u32,
+    /// The zoom that gave `n_match_zoomed` (1 = none of them beat the plain goal view).
+    #[serde(default = "unit_zoom")]
+    pub best_zoom: f32,
+}
+
+fn unit_zoom() -> f32 {
+    1.0
+}
+
+/// `dst` = the centre `1/zoom` of `src` scaled up to the full frame (bilinear): what a camera
+/// `zoom` times nearer to a fronto-parallel scene would see. A research aid for the
+/// matcher's range (`kprl-train arrival --goal-zoom`), not used by the runtime.
+pub fn zoom_centre(src: &Frame, zoom: f32, dst: &mut Frame) {
+    let (w, h) = (src.width as usize, src.height as usize);
+    let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+    for y in 0..h {
+        for x in 0..w {
+            let sx = (cx + (x as f32 + 0.5 - cx) / zoom - 0.5).clamp(0.0, (w - 1) as f32);
+            let sy = (cy + (y as f32 + 0.5 - cy) / zoom - 0.5).clamp(0.0, (h - 1) as f32);
+            let (x0, y0) = (sx as usize, sy as usize);
+            let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+            let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+            for c in 0..3 {
+                let p = |xx: usize, yy: usize| src.rgb[(yy * w + xx) * 3 + c] as f32;
+                let top = p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx;
+                let bot = p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx;
+                dst.rgb[(y * w + x) * 3 + c] = (top * (1.0 - fy) + bot * fy + 0.5) as u8;
+            }
+        }
+    }
 }
 
 /// Renders and labels `goals_per_scene * views_per_goal` views per scene through
@@ -45,6 +78,7 @@ pub fn collect<E: Extractor + ?Sized>(
     goals_per_scene: usize,
     views_per_goal: usize,
     ratio: f32,
+    goal_zooms: &[f32],
     seed: u64,
 ) -> Result<Vec<ArrivalSample>, String> {
     let (w, h) = extractor.input_size();
@@ -57,6 +91,11 @@ pub fn collect<E: Extractor + ?Sized>(
         ..SimConfig::default()
     };
     let mut frame = Frame::new(w, h);
+    let mut zoomed = Frame::new(w, h);
+    let mut zoomed_goals: Vec<Box<Features>> = goal_zooms
+        .iter()
+        .map(|_| Features::boxed(w, h, d))
+        .collect();
     let mut goal = Features::boxed(w, h, d);
     let mut obs = Features::boxed(w, h, d);
     let mut matches = MatchSet::default();
@@ -78,6 +117,10 @@ pub fn collect<E: Extractor + ?Sized>(
             extractor
                 .extract(&frame, &mut goal)
                 .map_err(|e| e.to_string())?;
+            for (&z, zg) in goal_zooms.iter().zip(zoomed_goals.iter_mut()) {
+                zoom_centre(&frame, z, &mut zoomed);
+                extractor.extract(&zoomed, zg).map_err(|e| e.to_string())?;
+            }
             let mut taken = 0;
             let mut tries = 0;
             while taken < views_per_goal && tries < views_per_goal * 20 {
@@ -99,8 +142,17 @@ pub fn collect<E: Extractor + ?Sized>(
                 extractor
                     .extract(&frame, &mut obs)
                     .map_err(|e| e.to_string())?;
+                let (mut n_zoomed, mut best_zoom) = (0u32, 1.0f32);
+                for (&z, zg) in goal_zooms.iter().zip(&zoomed_goals) {
+                    match_features(&obs, zg, &code, ratio, &mut matches);
+                    if matches.n_match() as u32 > n_zoomed {
+                        (n_zoomed, best_zoom) = (matches.n_match() as u32, z);
+                    }
+                }
                 match_features(&obs, &goal, &code, ratio, &mut matches);
                 out.push(ArrivalSample {
+                    n_match_zoomed: n_zoomed,
+                    best_zoom,
                     n_match: matches.n_match() as u32,
                     cos_dist: cosine_distance(&obs.global, &goal.global),
                     success: is_success(geo, yaw, ep.goal.yaw),
@@ -112,6 +164,62 @@ pub fn collect<E: Extractor + ?Sized>(
         }
     }
     Ok(out)
+}
+
+/// Geodesic-distance bins (metres) of [`signal_by_distance`]; episodes start 1.5-5 m away.
+pub const SIGNAL_DIST_BINS: [(f32, f32); 7] = [
+    (0.0, 0.5),
+    (0.5, 1.0),
+    (1.0, 1.5),
+    (1.5, 2.0),
+    (2.0, 3.0),
+    (3.0, 5.0),
+    (5.0, f32::INFINITY),
+];
+/// Heading-error bins (degrees) of [`signal_by_distance`].
+pub const SIGNAL_YAW_BINS: [(f32, f32); 3] = [(0.0, 20.0), (20.0, 60.0), (60.0, 180.1)];
+
+/// How much goal-relative signal the views carry, by distance and heading error from the
+/// goal: a Markdown table of mean n_match and median cos_dist(g_obs, g_goal) per cell
+/// (count in brackets). Where both stop changing with distance, no policy that sees only
+/// these two can tell nearer from farther.
+pub fn signal_by_distance(samples: &[ArrivalSample]) -> String {
+    let mut t = String::from("| geodesic to goal |");
+    for (a, b) in SIGNAL_YAW_BINS {
+        t += &format!(
+            " yaw err {a:.0}-{:.0} deg: mean n_match, median cos_dist |",
+            b.min(180.0)
+        );
+    }
+    t += "\n|---|";
+    t += &"---|".repeat(SIGNAL_YAW_BINS.len());
+    for (lo, hi) in SIGNAL_DIST_BINS {
+        t += &if hi.is_finite() {
+            format!("\n| {lo:.1}-{hi:.1} m |")
+        } else {
+            format!("\n| >= {lo:.1} m |")
+        };
+        for (a, b) in SIGNAL_YAW_BINS {
+            let cell: Vec<&ArrivalSample> = samples
+                .iter()
+                .filter(|s| (lo..hi).contains(&s.geodesic_m) && (a..b).contains(&s.yaw_err_deg))
+                .collect();
+            if cell.is_empty() {
+                t += " - |";
+                continue;
+            }
+            let mean_n = cell.iter().map(|s| s.n_match as f64).sum::<f64>() / cell.len() as f64;
+            let mut cos: Vec<f32> = cell.iter().map(|s| s.cos_dist).collect();
+            cos.sort_by(f32::total_cmp);
+            let med = if cos.len() % 2 == 1 {
+                cos[cos.len() / 2]
+            } else {
+                (cos[cos.len() / 2 - 1] + cos[cos.len() / 2]) / 2.0
+            };
+            t += &format!(" {mean_n:.2}, {med:.3} ({}) |", cell.len());
+        }
+    }
+    t
 }
 
 /// Detector quality on a sample set.
@@ -252,6 +360,8 @@ mod tests {
             success,
             geodesic_m: 0.0,
             yaw_err_deg: 0.0,
+            n_match_zoomed: 0,
+            best_zoom: 1.0,
         }
     }
 
@@ -264,7 +374,7 @@ mod tests {
             .collect();
         let run = || {
             let mut ex = PatchExtractor::new(160, 120);
-            collect(&mut ex, &scenes, 4, 10, 0.8, 9).unwrap()
+            collect(&mut ex, &scenes, 4, 10, 0.8, &[], 9).unwrap()
         };
         let a = run();
         assert_eq!(a.len(), 2 * 4 * 10);
@@ -280,6 +390,40 @@ mod tests {
         assert!(a.iter().zip(&b).all(|(x, y)| x.n_match == y.n_match
             && x.cos_dist == y.cos_dist
             && x.success == y.success));
+    }
+
+    #[test]
+    fn signal_table_bins_by_distance_and_heading() {
+        let mk = |n: u32, cos: f32, geo: f32, yaw: f32| ArrivalSample {
+            n_match: n,
+            cos_dist: cos,
+            success: false,
+            geodesic_m: geo,
+            yaw_err_deg: yaw,
+            n_match_zoomed: 0,
+            best_zoom: 1.0,
+        };
+        let samples = [
+            mk(10, 0.3, 0.2, 5.0),
+            mk(20, 0.5, 0.4, 10.0),
+            mk(0, 0.7, 4.0, 100.0),
+            mk(1, 0.9, 9.0, 30.0),
+        ];
+        let t = signal_by_distance(&samples);
+        let rows: Vec<&str> = t.lines().collect();
+        assert_eq!(rows.len(), 2 + SIGNAL_DIST_BINS.len(), "{t}");
+        assert!(
+            rows[2].starts_with("| 0.0-0.5 m | 15.00, 0.400 (2) | - | - |"),
+            "{t}"
+        );
+        assert!(
+            rows[7].starts_with("| 3.0-5.0 m | - | - | 0.00, 0.700 (1) |"),
+            "{t}"
+        );
+        assert!(
+            rows[8].starts_with("| >= 5.0 m | - | 1.00, 0.900 (1) | - |"),
+            "{t}"
+        );
     }
 
     #[test]

@@ -26,6 +26,10 @@ pub struct TrainConfig {
     /// the runtime that deploys the policy must match; recorded, not used by the trainer).
     #[serde(default = "one")]
     pub extractor_upsample: usize,
+    /// Keypoints the environments' extractor kept per image (`models.keypoints` of the
+    /// deploying runtime must match; recorded, not used by the trainer).
+    #[serde(default = "paper_keypoints")]
+    pub keypoints: usize,
     pub seed: u64,
     /// Total environment frames (policy steps) to train for.
     pub frames: u64,
@@ -114,6 +118,10 @@ impl UpdateStats {
             self.optimise_s
         )
     }
+}
+
+fn paper_keypoints() -> usize {
+    MAX_KEYPOINTS
 }
 
 fn one() -> usize {
