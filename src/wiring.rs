@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _, Result};
 use runtime::config::Config;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
-use runtime::onnx_policy::OnnxPolicy;
+use runtime::onnx_policy::{OnnxPolicy, TrainedObservation};
 use runtime::perception::Extractor;
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
 use runtime::policy::Policy;
@@ -100,7 +100,32 @@ pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> 
     }
     let p = OnnxPolicy::load(&path, global_dim)
         .with_context(|| format!("models.policy = {:?}", cfg.models.policy))?;
+    check_trained_observation(cfg, &p.trained_observation())?;
     Ok(Box::new(p))
+}
+
+/// Refuses a policy trained on other observations than the config makes: its match rows
+/// and n_match depend on the keypoint count and the ratio test.
+pub fn check_trained_observation(cfg: &Config, trained: &TrainedObservation) -> Result<()> {
+    if trained.keypoints as i64 != cfg.models.keypoints {
+        bail!(
+            "models.policy = {:?} was trained with {} keypoints per image (metadata              kprl.keypoints) but models.keypoints = {}: set models.keypoints = {}",
+            cfg.models.policy,
+            trained.keypoints,
+            cfg.models.keypoints,
+            trained.keypoints
+        );
+    }
+    if (trained.match_ratio as f64 - cfg.control.match_ratio).abs() > 1e-4 {
+        bail!(
+            "models.policy = {:?} was trained with Lowe ratio {} (metadata kprl.match_ratio)              but control.match_ratio = {}: set control.match_ratio = {}",
+            cfg.models.policy,
+            trained.match_ratio,
+            cfg.control.match_ratio,
+            trained.match_ratio
+        );
+    }
+    Ok(())
 }
 
 /// Whether a component name is one of the placeholders (flagged in every summary).

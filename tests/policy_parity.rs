@@ -68,7 +68,8 @@ fn export(net: &Net, stem: &str) -> (PathBuf, PathBuf) {
         tmp(&format!("{stem}.onnx")),
         tmp(&format!("{stem}_int8.onnx")),
     );
-    models::policy::export_policy_files(&net.arch, &st, &f, &q, stem, "test").unwrap();
+    models::policy::export_policy_files(&net.arch, &st, &f, &q, stem, "test", &Default::default())
+        .unwrap();
     (f, q)
 }
 
@@ -266,7 +267,9 @@ fn policy_with_the_wrong_input_size_is_refused() {
     // A file whose `matches` input is [1, 32, 8] instead of [1, 48, 8].
     let st = tmp("sizes.safetensors");
     let w = models::policy::read_safetensors(&st).unwrap();
-    let mut m = models::policy::policy_model(&net.arch, &w, false, "bad", "test").unwrap();
+    let mut m =
+        models::policy::policy_model(&net.arch, &w, false, "bad", "test", &Default::default())
+            .unwrap();
     let g = m.graph.as_mut().unwrap();
     g.input[0] = models::onnx::value_info("matches", &[1, 32, 8]);
     let bad = tmp("bad_matches.onnx");
@@ -286,7 +289,9 @@ fn policy_with_the_wrong_input_size_is_refused() {
     assert!(msg.contains("[1, 48, 8]") && msg.contains("32"), "{msg}");
 
     // An extractor-contract file (or anything without the policy contract) is refused too.
-    let mut m2 = models::policy::policy_model(&net.arch, &w, false, "bad", "test").unwrap();
+    let mut m2 =
+        models::policy::policy_model(&net.arch, &w, false, "bad", "test", &Default::default())
+            .unwrap();
     m2.metadata_props.retain(|p| p.key != "kprl.contract");
     let nometa = tmp("no_contract.onnx");
     std::fs::write(&nometa, models::onnx::encode(&m2)).unwrap();
@@ -315,7 +320,9 @@ fn preferred_action_selection_comes_from_the_file() {
     let st = tmp("selection.safetensors");
     let w = models::policy::read_safetensors(&st).unwrap();
     let with = |value: Option<&str>, name: &str| -> PathBuf {
-        let mut m = models::policy::policy_model(&net.arch, &w, false, "sel", "test").unwrap();
+        let mut m =
+            models::policy::policy_model(&net.arch, &w, false, "sel", "test", &Default::default())
+                .unwrap();
         m.metadata_props.retain(|p| p.key != META_ACTION_SELECTION);
         if let Some(v) = value {
             m.metadata_props
@@ -344,4 +351,61 @@ fn preferred_action_selection_comes_from_the_file() {
         runtime::placeholder::ServoPolicy::default().preferred_action_selection(),
         ActionSelection::Greedy
     );
+}
+
+/// The keypoint count and Lowe ratio a policy was trained with travel in its metadata
+/// (`kprl.keypoints`, `kprl.match_ratio`), and start-up refuses a config that observes
+/// differently, naming the key to set. A file without them (the shipped ones) means the
+/// paper's 48 / 0.8.
+#[test]
+fn trained_observation_is_recorded_and_checked_at_start_up() {
+    use runtime::config::Config;
+    use runtime::onnx_policy::contract::META_KEYPOINTS;
+    use runtime::onnx_policy::TrainedObservation;
+    let net = Net::new(PolicyArch::new(G, Fusion::Paper), 8).unwrap();
+    let (plain, _) = export(&net, "observed");
+    let p = OnnxPolicy::load(&plain, G).unwrap();
+    assert_eq!(p.trained_observation(), TrainedObservation::default());
+
+    let w = models::policy::read_safetensors(&tmp("observed.safetensors")).unwrap();
+    let obs = TrainedObservation {
+        keypoints: 128,
+        match_ratio: 0.9,
+    };
+    let m = models::policy::policy_model(&net.arch, &w, false, "k128", "test", &obs).unwrap();
+    let k128 = tmp("observed_k128.onnx");
+    std::fs::write(&k128, models::onnx::encode(&m)).unwrap();
+    assert_eq!(
+        OnnxPolicy::load(&k128, G).unwrap().trained_observation(),
+        obs
+    );
+
+    let mut cfg = Config::default();
+    cfg.models.policy = k128.display().to_string();
+    let refusal = |cfg: &Config| match kprl::wiring::build_policy(cfg, G) {
+        Ok(_) => panic!("build_policy accepted {:?}", cfg.models),
+        Err(e) => format!("{e:#}"),
+    };
+    let msg = refusal(&cfg);
+    assert!(
+        msg.contains("trained with 128 keypoints") && msg.contains("set models.keypoints = 128"),
+        "{msg}"
+    );
+    cfg.models.keypoints = 128;
+    let msg = refusal(&cfg);
+    assert!(msg.contains("set control.match_ratio = 0.9"), "{msg}");
+    cfg.control.match_ratio = 0.9;
+    assert!(kprl::wiring::build_policy(&cfg, G).is_ok());
+
+    // A value out of range is refused at load, naming the key.
+    let mut bad = m.clone();
+    for e in bad.metadata_props.iter_mut() {
+        if e.key == META_KEYPOINTS {
+            e.value = "300".into();
+        }
+    }
+    let path = tmp("observed_bad.onnx");
+    std::fs::write(&path, models::onnx::encode(&bad)).unwrap();
+    let msg = OnnxPolicy::load(&path, G).unwrap_err().to_string();
+    assert!(msg.contains(META_KEYPOINTS) && msg.contains("300"), "{msg}");
 }

@@ -33,6 +33,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
             },
             max_steps: 200,
             match_ratio: 0.8,
+            privileged_goal: false,
         },
         seed: 3,
         frames,
@@ -127,7 +128,16 @@ fn imitation_then_ppo_learns_checkpoints_resume_and_export() {
     // Export and run in the runtime.
     let st = d.join("policy.safetensors");
     let (f, q) = (d.join("p.onnx"), d.join("p_int8.onnx"));
-    models::policy::export_policy_files(&cfg.arch, &st, &f, &q, "smoke", "train_smoke").unwrap();
+    models::policy::export_policy_files(
+        &cfg.arch,
+        &st,
+        &f,
+        &q,
+        "smoke",
+        "train_smoke",
+        &Default::default(),
+    )
+    .unwrap();
     let p = OnnxPolicy::load(&f, cfg.arch.global_dim).unwrap();
     assert_eq!(p.state_dim(), cfg.arch.state_dim());
     OnnxPolicy::load(&q, cfg.arch.global_dim).unwrap();

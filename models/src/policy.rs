@@ -184,6 +184,7 @@ pub fn policy_model(
     int8: bool,
     name: &str,
     training: &str,
+    observation: &runtime::onnx_policy::TrainedObservation,
 ) -> Result<pb::ModelProto, ModelsError> {
     arch.check().map_err(ModelsError::Config)?;
     check_weights(arch, w)?;
@@ -347,7 +348,10 @@ pub fn policy_model(
         (META_TRAINING, training.to_string()),
         (META_ACTION_SELECTION, "sample".to_string()),
     ]
-    .map(|(k, v)| (k.to_string(), v));
+    .into_iter()
+    .chain(observation.metadata())
+    .map(|(k, v)| (k.to_string(), v))
+    .collect::<Vec<_>>();
     Ok(onnx::model("kprl-policy", wr.g, inputs, outputs, &meta))
 }
 
@@ -368,13 +372,14 @@ pub fn export_policy_files(
     out_int8: &Path,
     name: &str,
     training: &str,
+    observation: &runtime::onnx_policy::TrainedObservation,
 ) -> Result<(), ModelsError> {
     let w = read_safetensors(weights)?;
     for (int8, path, n) in [
         (false, out_f32, name.to_string()),
         (true, out_int8, format!("{name}-int8")),
     ] {
-        let m = policy_model(arch, &w, int8, &n, training)?;
+        let m = policy_model(arch, &w, int8, &n, training, observation)?;
         std::fs::write(path, onnx::encode(&m)).map_err(|source| ModelsError::Io {
             path: path.display().to_string(),
             source,

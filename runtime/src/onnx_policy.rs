@@ -61,6 +61,39 @@ pub mod contract {
     /// Optional: `"sample"` or `"greedy"`, what `control.action_selection = "auto"` uses;
     /// absent means `"sample"` (a PPO policy is stochastic by training).
     pub const META_ACTION_SELECTION: &str = "kprl.action_selection";
+    /// Optional: keypoints per image the policy was trained with (`models.keypoints`);
+    /// absent means the paper's 48.
+    pub const META_KEYPOINTS: &str = "kprl.keypoints";
+    /// Optional: the matcher's Lowe ratio during training (`control.match_ratio`); absent
+    /// means 0.8.
+    pub const META_MATCH_RATIO: &str = "kprl.match_ratio";
+}
+
+/// How the policy's observations were made during training. The match rows and n_match
+/// depend on both, so the runtime must observe the same way (checked at start-up).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainedObservation {
+    pub keypoints: usize,
+    pub match_ratio: f32,
+}
+
+impl Default for TrainedObservation {
+    fn default() -> Self {
+        TrainedObservation {
+            keypoints: crate::features::MAX_KEYPOINTS,
+            match_ratio: crate::features::DEFAULT_RATIO,
+        }
+    }
+}
+
+impl TrainedObservation {
+    /// The metadata entries an exporter writes.
+    pub fn metadata(&self) -> [(&'static str, String); 2] {
+        [
+            (contract::META_KEYPOINTS, self.keypoints.to_string()),
+            (contract::META_MATCH_RATIO, self.match_ratio.to_string()),
+        ]
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -113,6 +146,8 @@ pub struct OnnxPolicy {
     state_dim: usize,
     /// From `kprl.action_selection` (default sample).
     preferred: ActionSelection,
+    /// From `kprl.keypoints` / `kprl.match_ratio` (default 48 / 0.8).
+    trained: TrainedObservation,
     plan: TypedSimpleState,
     outputs: [usize; 3],
     /// Input tensors, allocated at load and overwritten in place every step.
@@ -189,6 +224,34 @@ impl OnnxPolicy {
                 })
             }
         };
+        let mut trained = TrainedObservation::default();
+        if let Some(v) = meta(contract::META_KEYPOINTS) {
+            trained.keypoints = match v.trim().parse::<usize>() {
+                Ok(k) if (1..=crate::features::MAX_DETECT).contains(&k) => k,
+                _ => {
+                    return Err(PolicyLoadError::Metadata {
+                        path: p,
+                        key: contract::META_KEYPOINTS,
+                        msg: format!(
+                            "{v:?}; allowed an integer in 1..={}",
+                            crate::features::MAX_DETECT
+                        ),
+                    })
+                }
+            };
+        }
+        if let Some(v) = meta(contract::META_MATCH_RATIO) {
+            trained.match_ratio = match v.trim().parse::<f32>() {
+                Ok(r) if r > 0.0 && r <= 1.0 => r,
+                _ => {
+                    return Err(PolicyLoadError::Metadata {
+                        path: p,
+                        key: contract::META_MATCH_RATIO,
+                        msg: format!("{v:?}; allowed a number in (0, 1]"),
+                    })
+                }
+            };
+        }
         let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
         for (index, name) in contract::INPUTS.iter().enumerate() {
             let found = inputs
@@ -278,11 +341,18 @@ impl OnnxPolicy {
             global_dim: g,
             state_dim: s,
             preferred,
+            trained,
             plan,
             outputs,
             inputs,
             state: vec![0.0; s],
         })
+    }
+
+    /// How the policy's observations were made in training (`kprl.keypoints`,
+    /// `kprl.match_ratio`; the paper's 48 / 0.8 when the file does not say).
+    pub fn trained_observation(&self) -> TrainedObservation {
+        self.trained
     }
 
     pub fn global_dim(&self) -> usize {

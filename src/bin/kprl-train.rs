@@ -163,6 +163,11 @@ struct TrainArgs {
     #[arg(long, default_value_t = runtime::features::MAX_KEYPOINTS as u16,
           value_parser = clap::value_parser!(u16).range(1..=runtime::features::MAX_DETECT as i64))]
     keypoints: u16,
+    /// Learner sanity check, not deployable: the network's first match row is the true goal
+    /// pose relative to the robot instead of a match (use with --variant local-only). No
+    /// ONNX file is exported.
+    #[arg(long)]
+    privileged_goal: bool,
     /// Save a checkpoint every N updates.
     #[arg(long, default_value_t = 5)]
     checkpoint_every: u64,
@@ -296,6 +301,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
             },
             max_steps: a.max_steps,
             match_ratio: a.match_ratio,
+            privileged_goal: a.privileged_goal,
         },
         seed: a.seed,
         frames: a.frames,
@@ -630,7 +636,13 @@ fn train(a: TrainArgs) -> Result<()> {
     trainer
         .save_checkpoint(&a.out)
         .map_err(anyhow::Error::msg)?;
-    export(&a.out)?;
+    if cfg.env.privileged_goal {
+        eprintln!(
+            "kprl-train: --privileged-goal run: no ONNX export (the runtime has no such input)"
+        );
+    } else {
+        export(&a.out)?;
+    }
     kprl::train_plot::plot_success(&[csv_path], &a.out.join("training_curve.png"))?;
     Ok(())
 }
@@ -664,6 +676,10 @@ fn export(dir: &Path) -> Result<()> {
         &int8_path,
         cfg.arch.fusion.as_str(),
         &training,
+        &runtime::onnx_policy::TrainedObservation {
+            keypoints: cfg.keypoints,
+            match_ratio: cfg.env.match_ratio,
+        },
     )
     .with_context(|| format!("exporting {}", dir.display()))?;
     eprintln!(

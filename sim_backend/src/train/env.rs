@@ -35,6 +35,37 @@ pub struct EnvConfig {
     pub reward_cfg: RewardConfig,
     pub max_steps: u32,
     pub match_ratio: f32,
+    /// Learner sanity check, not deployable: the first match row is replaced by the true
+    /// goal pose relative to the robot (see [`privileged_goal_row`]) and the other rows are
+    /// masked out. Shows whether the trainer learns to navigate when the input carries
+    /// the goal's position (`kprl-train --privileged-goal`).
+    #[serde(default)]
+    pub privileged_goal: bool,
+}
+
+/// The privileged row: goal position in the robot frame (x ahead, y left) / 5 m, sin and
+/// cos of the goal heading minus the robot's, Euclidean and geodesic distance / 5 m.
+pub fn privileged_goal_row(sim: &SimBackend) -> [f32; MATCH_FEATURE_DIM] {
+    let p = sim.pose();
+    let Some(ep) = sim.episode() else {
+        return [0.0; MATCH_FEATURE_DIM];
+    };
+    let (dx, dy) = (ep.goal.x - p.x, ep.goal.y - p.y);
+    let (c, s) = (p.yaw.cos(), p.yaw.sin());
+    let (ahead, left) = (c * dx + s * dy, -s * dx + c * dy);
+    let dyaw = ep.goal.yaw - p.yaw;
+    let geo = sim.geodesic_to_goal();
+    let geo = if geo.is_finite() { geo.min(20.0) } else { 20.0 };
+    [
+        (ahead / 5.0) as f32,
+        (left / 5.0) as f32,
+        dyaw.sin() as f32,
+        dyaw.cos() as f32,
+        (dx.hypot(dy) / 5.0) as f32,
+        (geo / 5.0) as f32,
+        0.0,
+        0.0,
+    ]
 }
 
 /// One environment's observation after a step (or after a reset).
@@ -179,6 +210,12 @@ impl<E: Extractor> Worker<E> {
         let (go, gg) = (&self.obs_feats.global[..], &slot.goal.global[..]);
         out.rows = self.matches.rows;
         out.mask = self.matches.mask;
+        if self.cfg.privileged_goal {
+            out.rows = [[0.0; MATCH_FEATURE_DIM]; MAX_KEYPOINTS];
+            out.mask = [0.0; MAX_KEYPOINTS];
+            out.rows[0] = privileged_goal_row(&slot.sim);
+            out.mask[0] = 1.0;
+        }
         out.globals.clear();
         out.globals.extend_from_slice(go);
         out.globals.extend_from_slice(gg);
