@@ -51,6 +51,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
         clip: 0.2,
         value_clip: 0.2,
         vf_coef: 0.5,
+        bc_vf_coef: None,
         ent_coef: 0.01,
         max_grad_norm: 0.5,
         adam_eps: 1e-5,

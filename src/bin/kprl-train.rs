@@ -163,6 +163,10 @@ struct TrainArgs {
     #[arg(long, default_value_t = runtime::features::MAX_KEYPOINTS as u16,
           value_parser = clap::value_parser!(u16).range(1..=runtime::features::MAX_DETECT as i64))]
     keypoints: u16,
+    /// Value-loss weight during the imitation warm-up (default: the PPO weight 0.5); 0
+    /// trains the warm-up on the expert's labels alone.
+    #[arg(long)]
+    bc_value_coef: Option<f32>,
     /// Learner sanity check, not deployable: the network's first match row is the true goal
     /// pose relative to the robot instead of a match (use with --variant local-only). No
     /// ONNX file is exported.
@@ -201,6 +205,10 @@ struct ProbeArgs {
     max_steps: u32,
     #[command(flatten)]
     ex: ExtractorArgs,
+    /// Learner sanity check: the first match row is the true relative goal pose (as
+    /// `kprl-train --privileged-goal`); use with --variant local-only.
+    #[arg(long)]
+    privileged_goal: bool,
     /// Also write the reports as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -319,6 +327,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
         clip: 0.2,
         value_clip: 0.2,
         vf_coef: 0.5,
+        bc_vf_coef: a.bc_value_coef,
         ent_coef: a.ent_coef,
         max_grad_norm: 0.5,
         adam_eps: 1e-5,
@@ -466,6 +475,7 @@ fn probe(p: ProbeArgs) -> Result<()> {
     cfg.env.max_steps = p.max_steps;
     cfg.extractor_upsample = p.ex.extractor_upsample as usize;
     cfg.keypoints = p.ex.keypoints as usize;
+    cfg.env.privileged_goal = p.privileged_goal;
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut trainer =
         Trainer::new(cfg.clone(), scenes, factory, None).map_err(anyhow::Error::msg)?;
@@ -545,6 +555,9 @@ fn train(a: TrainArgs) -> Result<()> {
             "--match-ratio {} is out of range: allowed (0, 1] (1 = no ratio test)",
             a.match_ratio
         );
+    }
+    if let Some(v) = a.bc_value_coef.filter(|v| !(v.is_finite() && *v >= 0.0)) {
+        bail!("--bc-value-coef {v} is out of range: allowed >= 0");
     }
     let (ex_path, global_dim, scenes, factory) =
         environments(&a.extractor, a.extractor_upsample as usize, a.keypoints)?;

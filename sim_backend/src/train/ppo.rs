@@ -54,6 +54,11 @@ pub struct TrainConfig {
     pub clip: f32,
     pub value_clip: f32,
     pub vf_coef: f32,
+    /// Value-loss weight during the imitation warm-up (`None` = `vf_coef`). The critic's
+    /// regression on returns of up to r_success shares the trunk with the imitated actor;
+    /// 0 trains the warm-up on the expert's labels alone.
+    #[serde(default)]
+    pub bc_vf_coef: Option<f32>,
     pub ent_coef: f32,
     pub max_grad_norm: f32,
     pub adam_eps: f64,
@@ -717,7 +722,12 @@ impl Trainer {
             let vl = (vl_plain.maximum(&vl_clip)?.mean_all()? * 0.5)?;
             (pl, vl, Tensor::zeros((), DType::F32, dev)?)
         };
-        let loss = ((&policy_loss + (&value_loss * c.vf_coef as f64)?)? + &bc_loss)?;
+        let vf = if bc {
+            c.bc_vf_coef.unwrap_or(c.vf_coef)
+        } else {
+            c.vf_coef
+        };
+        let loss = ((&policy_loss + (&value_loss * vf as f64)?)? + &bc_loss)?;
         let loss = (loss - (&entropy * c.ent_coef as f64)?)?;
         let parts = [
             policy_loss.to_scalar::<f32>()? as f64,
