@@ -144,6 +144,45 @@ fn imitation_then_ppo_learns_checkpoints_resume_and_export() {
     OnnxPolicy::load(&q, cfg.arch.global_dim).unwrap();
 }
 
+/// `bc_vf_coef = Some(0)`: the imitation warm-up trains on the expert's labels alone, so
+/// the critic head gets no gradient and stays exactly as initialised; with the default (the
+/// PPO weight) it moves.
+#[test]
+fn imitation_without_value_loss_leaves_the_critic_alone() {
+    use runtime::policy_arch::names::CRITIC_W;
+    let critic_after = |bc_vf_coef: Option<f32>| {
+        let mut cfg = config(1024, 1024);
+        cfg.bc_vf_coef = bc_vf_coef;
+        let mut t = Trainer::new(cfg, scenes(), factory(), None).unwrap();
+        let read = |t: &Trainer| -> Vec<f32> {
+            let v = t
+                .net
+                .vars()
+                .into_iter()
+                .find(|(n, _)| *n == CRITIC_W)
+                .unwrap()
+                .1;
+            v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let before = read(&t);
+        let mut bc_loss = Vec::new();
+        while !t.done() {
+            let s = t.update().unwrap();
+            assert_eq!(s.phase, "imitation");
+            bc_loss.push(s.bc_loss);
+        }
+        assert!(bc_loss.iter().all(|l| l.is_finite() && *l > 0.0));
+        (before, read(&t))
+    };
+    let (before, after) = critic_after(Some(0.0));
+    assert_eq!(before, after, "the critic moved without a value loss");
+    let (before, after) = critic_after(None);
+    assert_ne!(
+        before, after,
+        "the critic did not move with the default value loss"
+    );
+}
+
 #[test]
 fn training_is_deterministic_given_the_seed() {
     let run = || {
