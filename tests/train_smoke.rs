@@ -107,6 +107,12 @@ fn imitation_then_ppo_learns_checkpoints_resume_and_export() {
         assert!(s.policy_loss.is_finite() && s.value_loss.is_finite() && s.entropy > 0.0);
         assert!(s.grad_norm > 0.0);
     }
+    // PPO's probability ratio starts at 1: the optimiser's sequence forward (from the
+    // rollout's initial state, resets where episodes ended) reproduces the action
+    // probabilities the rollout sampled with, step by step.
+    let devs: Vec<f64> = stats.iter().map(|s| s.first_ratio_dev).collect();
+    eprintln!("first-minibatch mean |ratio - 1| per update: {devs:?}");
+    assert!(devs.iter().all(|d| *d < 1e-4), "{devs:?}");
     assert!(t.state.episodes > 0, "no episode finished in 4096 frames");
 
     // Checkpoint, resume: counters and weights come back, training continues.

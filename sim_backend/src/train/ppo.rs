@@ -91,6 +91,10 @@ pub struct UpdateStats {
     pub entropy: f64,
     pub bc_loss: f64,
     pub grad_norm: f64,
+    /// Mean |pi_new / pi_old - 1| on the update's first minibatch, before any step: 0 up
+    /// to rounding when the sequence forward of the optimiser reproduces the rollout's
+    /// step-by-step forward (PPO's ratio must start at 1). Not in the CSV.
+    pub first_ratio_dev: f64,
     pub lr: f64,
     pub elapsed_s: f64,
     /// Seconds spent stepping environments / optimising in this update.
@@ -585,6 +589,7 @@ impl Trainer {
         let per_mb = n / mb;
         let (mut pl_sum, mut vl_sum, mut ent_sum, mut bc_sum, mut gn_sum, mut count) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0f64);
+        let mut first_ratio_dev = None;
         for _epoch in 0..c.epochs {
             for i in (1..n).rev() {
                 env_order.swap(i, rng.index(i + 1));
@@ -631,6 +636,7 @@ impl Trainer {
                         &pick(&ret, 1),
                     )
                     .map_err(cerr)?;
+                first_ratio_dev.get_or_insert(parts[4]);
                 let gn = self.apply(&loss, lr).map_err(cerr)?;
                 pl_sum += parts[0];
                 vl_sum += parts[1];
@@ -668,6 +674,7 @@ impl Trainer {
             entropy: ent_sum / count,
             bc_loss: bc_sum / count,
             grad_norm: gn_sum / count,
+            first_ratio_dev: first_ratio_dev.unwrap_or(0.0),
             lr,
             elapsed_s: self.state.elapsed_s,
             rollout_s,
@@ -689,7 +696,7 @@ impl Trainer {
         old_v: &[f32],
         adv: &[f32],
         ret: &[f32],
-    ) -> CResult<(Tensor, [f64; 4])> {
+    ) -> CResult<(Tensor, [f64; 5])> {
         let c = &self.cfg;
         let dev = &Device::Cpu;
         let m = act.len();
@@ -701,19 +708,20 @@ impl Trainer {
         let old_v_t = Tensor::from_slice(old_v, m, dev)?;
         let v = &out.values;
         let vl_plain = (v - &ret_t)?.sqr()?;
+        let a = Tensor::from_slice(act, (m, 1), dev)?;
+        let ratio =
+            (logp_all.gather(&a, 1)?.squeeze(1)? - Tensor::from_slice(old_logp, m, dev)?)?.exp()?;
+        let ratio_dev = (&ratio - 1.0)?.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
         let (policy_loss, value_loss, bc_loss) = if bc {
             let e = Tensor::from_slice(expert, (m, 1), dev)?;
             let ce = logp_all.gather(&e, 1)?.squeeze(1)?.neg()?.mean_all()?;
             let vl = (vl_plain.mean_all()? * 0.5)?;
             (Tensor::zeros((), DType::F32, dev)?, vl, ce)
         } else {
-            let a = Tensor::from_slice(act, (m, 1), dev)?;
-            let logp = logp_all.gather(&a, 1)?.squeeze(1)?;
             let mean = adv.iter().sum::<f32>() / m as f32;
             let std = (adv.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / m as f32).sqrt();
             let advn: Vec<f32> = adv.iter().map(|v| (v - mean) / (std + 1e-8)).collect();
             let adv_t = Tensor::from_slice(&advn, m, dev)?;
-            let ratio = (logp - Tensor::from_slice(old_logp, m, dev)?)?.exp()?;
             let s1 = (&ratio * &adv_t)?;
             let s2 = (ratio.clamp(1.0 - c.clip, 1.0 + c.clip)? * &adv_t)?;
             let pl = s1.minimum(&s2)?.mean_all()?.neg()?;
@@ -734,6 +742,7 @@ impl Trainer {
             value_loss.to_scalar::<f32>()? as f64,
             entropy.to_scalar::<f32>()? as f64,
             bc_loss.to_scalar::<f32>()? as f64,
+            ratio_dev,
         ];
         Ok((loss, parts))
     }
