@@ -109,7 +109,7 @@ pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> 
 pub fn check_trained_observation(cfg: &Config, trained: &TrainedObservation) -> Result<()> {
     if trained.keypoints as i64 != cfg.models.keypoints {
         bail!(
-            "models.policy = {:?} was trained with {} keypoints per image (metadata              kprl.keypoints) but models.keypoints = {}: set models.keypoints = {}",
+            "models.policy = {:?} was trained with {} keypoints per image (metadata kprl.keypoints) but models.keypoints = {}: set models.keypoints = {}",
             cfg.models.policy,
             trained.keypoints,
             cfg.models.keypoints,
@@ -118,7 +118,7 @@ pub fn check_trained_observation(cfg: &Config, trained: &TrainedObservation) -> 
     }
     if (trained.match_ratio as f64 - cfg.control.match_ratio).abs() > 1e-4 {
         bail!(
-            "models.policy = {:?} was trained with Lowe ratio {} (metadata kprl.match_ratio)              but control.match_ratio = {}: set control.match_ratio = {}",
+            "models.policy = {:?} was trained with Lowe ratio {} (metadata kprl.match_ratio) but control.match_ratio = {}: set control.match_ratio = {}",
             cfg.models.policy,
             trained.match_ratio,
             cfg.control.match_ratio,

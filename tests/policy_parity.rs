@@ -388,7 +388,9 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     };
     let msg = refusal(&cfg);
     assert!(
-        msg.contains("trained with 128 keypoints") && msg.contains("set models.keypoints = 128"),
+        msg.contains("trained with 128 keypoints")
+            && msg.contains("set models.keypoints = 128")
+            && !msg.contains("  "),
         "{msg}"
     );
     cfg.models.keypoints = 128;
