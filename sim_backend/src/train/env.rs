@@ -316,3 +316,41 @@ impl Obs {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::motion::Pose;
+
+    /// At the goal pose the row says "here, aligned"; with the robot facing the goal from
+    /// 2 m behind it, "0.4 ahead (2 m / 5), nothing to the side, same heading".
+    #[test]
+    fn privileged_row_is_the_goal_in_the_robot_frame() {
+        let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
+        let sim = SimBackend::from_shared_scene(scene.clone(), SimConfig::default());
+        let mut rng = Rng::new(5);
+        // The first episode whose goal has free floor 2 m behind it.
+        let (ep, behind) = (1..200)
+            .find_map(|id| {
+                let ep = sample_episode(&scene, &mut rng, id)?;
+                let g = ep.goal;
+                let behind = Pose::new(g.x - 2.0 * g.yaw.cos(), g.y - 2.0 * g.yaw.sin(), g.yaw);
+                sim.set_episode(&ep).ok()?;
+                sim.set_pose(behind).ok()?;
+                Some((ep, behind))
+            })
+            .expect("no goal with free floor behind it in 200 episodes");
+        sim.set_pose(behind).unwrap();
+        let r = privileged_goal_row(&sim);
+        assert!((r[0] - 0.4).abs() < 1e-5 && r[1].abs() < 1e-5, "{r:?}");
+        assert!(
+            (r[3] - 1.0).abs() < 1e-5 && (r[4] - 0.4).abs() < 1e-5,
+            "{r:?}"
+        );
+        sim.set_pose(ep.goal).unwrap();
+        let r = privileged_goal_row(&sim);
+        for (got, want) in r.iter().zip([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]) {
+            assert!((got - want).abs() < 1e-5, "{r:?}");
+        }
+    }
+}
