@@ -370,6 +370,16 @@ fn environments(
     Ok((ex_path, global_dim, scenes, factory))
 }
 
+impl ExtractorArgs {
+    fn environments(&self) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
+        environments(
+            &self.extractor,
+            self.extractor_upsample as usize,
+            self.keypoints,
+        )
+    }
+}
+
 fn fusion_of(v: Variant) -> Fusion {
     match v {
         Variant::Keypointrl => Fusion::Paper,
@@ -394,11 +404,7 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
     {
         bail!("--goal-zoom {z}: must be in (1, 8]");
     }
-    let (ex_path, _, scenes, factory) = environments(
-        &a.ex.extractor,
-        a.ex.extractor_upsample as usize,
-        a.ex.keypoints,
-    )?;
+    let (ex_path, _, scenes, factory) = a.ex.environments()?;
     let mut ex = factory().map_err(anyhow::Error::msg)?;
     let t0 = std::time::Instant::now();
     let samples = collect(
@@ -464,11 +470,7 @@ fn probe(p: ProbeArgs) -> Result<()> {
     if p.chunks == 0 || p.val_chunks == 0 || p.epochs == 0 || p.batch_envs == 0 {
         bail!("--chunks, --val-chunks, --epochs and --batch-envs must be at least 1");
     }
-    let (ex_path, global_dim, scenes, factory) = environments(
-        &p.ex.extractor,
-        p.ex.extractor_upsample as usize,
-        p.ex.keypoints,
-    )?;
+    let (ex_path, global_dim, scenes, factory) = p.ex.environments()?;
     // The default training settings (rollout 128, 8 environments), with this seed.
     let args = Cli::parse_from(["kprl-train", "--seed", &p.seed.to_string()]).train;
     let mut cfg = config_from_args(&args, global_dim);
