@@ -196,8 +196,9 @@ pub fn mutual_nn_matches(obs: &Features, goal: &Features, ratio: f32, out: &mut 
             push_best_two(&mut col[j], i as u16, v);
         }
     }
-    let r2 = ratio * ratio; // distances are squared
-                            // (best / second-best of the goal keypoint's column, obs, goal) of every mutual match.
+    // Distances are squared, so the ratio is too.
+    let r2 = ratio * ratio;
+    // (best / second-best of the goal keypoint's column, obs, goal) of every mutual match.
     let mut found: HVec<(f32, u16, u16), MAX_DETECT> = HVec::new();
     for (j, &(b, b1, b2)) in col.iter().enumerate().take(ng) {
         let col_passes = no == 1 || b1 < r2 * b2;

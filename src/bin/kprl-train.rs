@@ -151,18 +151,8 @@ struct TrainArgs {
     match_ratio: f32,
     #[arg(long, default_value_t = 0.01)]
     ent_coef: f32,
-    /// Extractor ONNX file the environments observe through (default: the generated XFeat).
-    #[arg(long)]
-    extractor: Option<PathBuf>,
-    /// Detection scale, as the runtime's `models.extractor_upsample`: the file takes frames
-    /// this many times the camera frame (e.g. 2 with `xfeat_320x240.onnx` for 160x120).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
-    extractor_upsample: u8,
-    /// Keypoints the extractor keeps per image, as the runtime's `models.keypoints` (the
-    /// paper's 48 by default; the matcher keeps the 48 most distinctive matches).
-    #[arg(long, default_value_t = runtime::features::MAX_KEYPOINTS as u16,
-          value_parser = clap::value_parser!(u16).range(1..=runtime::features::MAX_DETECT as i64))]
-    keypoints: u16,
+    #[command(flatten)]
+    ex: ExtractorArgs,
     /// Value-loss weight during the imitation warm-up (default: the PPO weight 0.5); 0
     /// trains the warm-up on the expert's labels alone.
     #[arg(long)]
@@ -214,13 +204,14 @@ struct ProbeArgs {
     json: Option<PathBuf>,
 }
 
-/// The extractor a probe or fit observes through.
+/// The extractor the environments (training, probe, arrival fit) observe through.
 #[derive(clap::Args)]
 struct ExtractorArgs {
-    /// Extractor ONNX file (default: the generated XFeat).
+    /// Extractor ONNX file the environments observe through (default: the generated XFeat).
     #[arg(long)]
     extractor: Option<PathBuf>,
-    /// Detection scale (see the training options).
+    /// Detection scale, as the runtime's `models.extractor_upsample`: the file takes frames
+    /// this many times the camera frame (e.g. 2 with `xfeat_320x240.onnx` for 160x120).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=4))]
     extractor_upsample: u8,
     /// Keypoints the extractor keeps per image, as the runtime's `models.keypoints` (the
@@ -296,8 +287,8 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
             GlobalInputArg::Concat => GlobalInput::Concat,
             GlobalInputArg::Similarity => GlobalInput::Similarity,
         }),
-        extractor_upsample: a.extractor_upsample as usize,
-        keypoints: a.keypoints as usize,
+        extractor_upsample: a.ex.extractor_upsample as usize,
+        keypoints: a.ex.keypoints as usize,
         env: EnvConfig {
             reward: match a.reward {
                 Reward::SelfSupervised => RewardKind::SelfSupervised,
@@ -561,8 +552,7 @@ fn train(a: TrainArgs) -> Result<()> {
     if let Some(v) = a.bc_value_coef.filter(|v| !(v.is_finite() && *v >= 0.0)) {
         bail!("--bc-value-coef {v} is out of range: allowed >= 0");
     }
-    let (ex_path, global_dim, scenes, factory) =
-        environments(&a.extractor, a.extractor_upsample as usize, a.keypoints)?;
+    let (ex_path, global_dim, scenes, factory) = a.ex.environments()?;
     let resume = a.resume && a.out.join("train_state.json").exists();
     let cfg = if resume {
         let p = a.out.join("train_config.json");
