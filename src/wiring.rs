@@ -10,8 +10,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context as _, Result};
 use runtime::config::Config;
+use runtime::features::COLOUR_BINS;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
-use runtime::onnx_policy::{OnnxPolicy, TrainedObservation};
+use runtime::onnx_policy::{OnnxPolicy, PolicyLoadError, TrainedObservation};
 use runtime::perception::Extractor;
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
 use runtime::policy::Policy;
@@ -66,6 +67,7 @@ pub fn build_extractor(cfg: &Config) -> Result<Box<dyn Extractor>> {
     let ex_cfg = OnnxExtractorConfig {
         upsample: cfg.models.extractor_upsample as usize,
         max_keypoints: cfg.models.keypoints as usize,
+        colour_histogram: cfg.models.colour_histogram,
         ..Default::default()
     };
     let ex = OnnxExtractor::load(&path, &ex_cfg)
@@ -98,8 +100,25 @@ pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> 
             path.display()
         );
     }
-    let p = OnnxPolicy::load(&path, global_dim)
-        .with_context(|| format!("models.policy = {:?}", cfg.models.policy))?;
+    let p = match OnnxPolicy::load(&path, global_dim) {
+        Ok(p) => p,
+        // The usual cause of a size mismatch between our own files: the colour histogram.
+        Err(PolicyLoadError::GlobalDim {
+            policy, extractor, ..
+        }) if policy.abs_diff(extractor) == COLOUR_BINS => {
+            let want = policy > extractor;
+            bail!(
+                "models.policy = {:?} takes {policy}-d global descriptors and the extractor \
+                 gives {extractor}: the policy was trained {} the colour histogram (metadata \
+                 kprl.colour_histogram): set models.colour_histogram = {want}",
+                cfg.models.policy,
+                if want { "with" } else { "without" }
+            )
+        }
+        Err(e) => {
+            return Err(e).with_context(|| format!("models.policy = {:?}", cfg.models.policy))
+        }
+    };
     check_trained_observation(cfg, &p.trained_observation())?;
     Ok(Box::new(p))
 }
@@ -123,6 +142,15 @@ pub fn check_trained_observation(cfg: &Config, trained: &TrainedObservation) -> 
             trained.match_ratio,
             cfg.control.match_ratio,
             trained.match_ratio
+        );
+    }
+    if trained.colour_histogram != cfg.models.colour_histogram {
+        bail!(
+            "models.policy = {:?} was trained with colour_histogram = {} (metadata kprl.colour_histogram) but models.colour_histogram = {}: set models.colour_histogram = {}",
+            cfg.models.policy,
+            trained.colour_histogram,
+            cfg.models.colour_histogram,
+            trained.colour_histogram
         );
     }
     Ok(())

@@ -808,6 +808,97 @@ fn global_recall(files: &ModelFiles) {
     assert!(recalls[1] >= 0.5, "int8 recall@1 {:.3}", recalls[1]);
 }
 
+/// `models.colour_histogram`: the global descriptor becomes `[VLAD, colour histogram] /
+/// sqrt(2)`, so its cosine distance is the mean of the two parts'; and on views around goals
+/// in held-out scenes it orders "1-2 m from the goal" before "3-5 m" more often than VLAD
+/// alone (measured on training scenes, `cargo run --release --example global_signal`:
+/// AUC 0.85 vs 0.77 for 1-2 m against 3-4 m).
+#[test]
+fn colour_histogram_joins_the_global_descriptor() {
+    let Some(files) = model_files() else {
+        return;
+    };
+    let mut plain = load(&files.f32, 1);
+    let mut colour = OnnxExtractor::load(
+        &files.f32,
+        &OnnxExtractorConfig {
+            colour_histogram: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let g = plain.global_dim();
+    assert_eq!(colour.global_dim(), g + runtime::features::COLOUR_BINS);
+    let r = Renderer::new(W, H);
+    let scene = Scene::generate(TEST_SCENE_SEEDS[0]);
+    let mut rng = Rng::new(77);
+    let a = random_free_pose(&scene, &r, &mut rng);
+    let b = random_free_pose(&scene, &r, &mut rng);
+    let (pa, ca) = (
+        extract(&mut plain, &a.frame),
+        extract(&mut colour, &a.frame),
+    );
+    let (pb, cb) = (
+        extract(&mut plain, &b.frame),
+        extract(&mut colour, &b.frame),
+    );
+    let s = std::f32::consts::FRAC_1_SQRT_2;
+    for (p, c) in [(&pa, &ca), (&pb, &cb)] {
+        assert_eq!(c.keypoints, p.keypoints, "the local branch is unchanged");
+        for (x, y) in p.global.iter().zip(&c.global[..g]) {
+            assert!((x * s - y).abs() < 1e-6);
+        }
+        let n: f32 = c.global.iter().map(|v| v * v).sum();
+        assert!((n - 1.0).abs() < 1e-4, "|g|^2 = {n}");
+    }
+    let mut ha = [0.0f32; runtime::features::COLOUR_BINS];
+    let mut hb = ha;
+    runtime::features::colour_histogram_into(&a.frame.rgb, 1.0, &mut ha);
+    runtime::features::colour_histogram_into(&b.frame.rgb, 1.0, &mut hb);
+    let mean = (cosine_distance(&pa.global, &pb.global) + cosine_distance(&ha, &hb)) / 2.0;
+    let joined = cosine_distance(&ca.global, &cb.global);
+    assert!((joined - mean).abs() < 1e-4, "{joined} vs {mean}");
+
+    // Near against far, around goals of 4 held-out scenes.
+    use sim_backend::train::arrival::{collect, ArrivalSample};
+    let scenes: Vec<std::sync::Arc<Scene>> = TEST_SCENE_SEEDS[..4]
+        .iter()
+        .map(|&s| std::sync::Arc::new(Scene::generate(s)))
+        .collect();
+    let auc = |ex: &mut OnnxExtractor| {
+        let v = collect(ex, &scenes, 8, 24, DEFAULT_RATIO, &[], 3).unwrap();
+        let bin = |lo: f32, hi: f32| -> Vec<&ArrivalSample> {
+            v.iter()
+                .filter(|s| (lo..hi).contains(&s.geodesic_m) && s.yaw_err_deg < 60.0)
+                .collect()
+        };
+        let (near, far) = (bin(1.0, 2.0), bin(3.0, 5.0));
+        let mut wins = 0.0;
+        for a in &near {
+            for b in &far {
+                wins += match a.cos_dist.total_cmp(&b.cos_dist) {
+                    std::cmp::Ordering::Less => 1.0,
+                    std::cmp::Ordering::Equal => 0.5,
+                    _ => 0.0,
+                };
+            }
+        }
+        assert!(
+            near.len() >= 20 && far.len() >= 20,
+            "{} / {}",
+            near.len(),
+            far.len()
+        );
+        wins / (near.len() * far.len()) as f64
+    };
+    let (auc_plain, auc_colour) = (auc(&mut plain), auc(&mut colour));
+    eprintln!("AUC 1-2 m before 3-5 m: VLAD {auc_plain:.3}, VLAD + colour {auc_colour:.3}");
+    assert!(
+        auc_colour > auc_plain + 0.03,
+        "colour histogram AUC {auc_colour:.3} vs VLAD {auc_plain:.3}"
+    );
+}
+
 /// Diagnostics: writes the test pairs (poses, BT.601 luma, z-depth) to `$KPRL_DUMP_PAIRS`
 /// (raw little-endian f32 files + `pairs.json`) for offline analysis. Run with
 /// `KPRL_DUMP_PAIRS=/tmp/pairs cargo test --release -p kprl --test perception_sim -- --ignored dump_pairs`.

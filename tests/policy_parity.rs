@@ -353,8 +353,9 @@ fn preferred_action_selection_comes_from_the_file() {
     );
 }
 
-/// The keypoint count and Lowe ratio a policy was trained with travel in its metadata
-/// (`kprl.keypoints`, `kprl.match_ratio`), and start-up refuses a config that observes
+/// The keypoint count, Lowe ratio and colour histogram a policy was trained with travel in
+/// its metadata (`kprl.keypoints`, `kprl.match_ratio`, `kprl.colour_histogram`), and
+/// start-up refuses a config that observes
 /// differently, naming the key to set. A file without them (the shipped ones) means the
 /// paper's 48 / 0.8.
 #[test]
@@ -371,6 +372,7 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     let obs = TrainedObservation {
         keypoints: 128,
         match_ratio: 0.9,
+        colour_histogram: true,
     };
     let m = models::policy::policy_model(&net.arch, &w, false, "k128", "test", &obs).unwrap();
     let k128 = tmp("observed_k128.onnx");
@@ -397,7 +399,27 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     let msg = refusal(&cfg);
     assert!(msg.contains("set control.match_ratio = 0.9"), "{msg}");
     cfg.control.match_ratio = 0.9;
+    let msg = refusal(&cfg);
+    assert!(msg.contains("set models.colour_histogram = true"), "{msg}");
+    cfg.models.colour_histogram = true;
     assert!(kprl::wiring::build_policy(&cfg, G).is_ok());
+
+    // A policy whose global input is the histogram's 512 larger than the extractor's
+    // descriptor: the size refusal says which key to set.
+    let wide = Net::new(
+        PolicyArch::new(G + runtime::features::COLOUR_BINS, Fusion::Paper),
+        8,
+    )
+    .unwrap();
+    let (wide_path, _) = export(&wide, "observed_wide");
+    let mut cfg = Config::default();
+    cfg.models.policy = wide_path.display().to_string();
+    let msg = refusal(&cfg);
+    assert!(
+        msg.contains("takes 576-d global descriptors and the extractor gives 64")
+            && msg.contains("set models.colour_histogram = true"),
+        "{msg}"
+    );
 
     // A value out of range is refused at load, naming the key.
     let mut bad = m.clone();
@@ -410,4 +432,16 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     std::fs::write(&path, models::onnx::encode(&bad)).unwrap();
     let msg = OnnxPolicy::load(&path, G).unwrap_err().to_string();
     assert!(msg.contains(META_KEYPOINTS) && msg.contains("300"), "{msg}");
+    let mut bad = m.clone();
+    for e in bad.metadata_props.iter_mut() {
+        if e.key == runtime::onnx_policy::contract::META_COLOUR_HISTOGRAM {
+            e.value = "yes".into();
+        }
+    }
+    std::fs::write(&path, models::onnx::encode(&bad)).unwrap();
+    let msg = OnnxPolicy::load(&path, G).unwrap_err().to_string();
+    assert!(
+        msg.contains("kprl.colour_histogram") && msg.contains("\"yes\""),
+        "{msg}"
+    );
 }

@@ -81,12 +81,16 @@ fn post_process_and_match_without_allocating(max_keypoints: usize) {
     let mut b = Features::boxed(w as u32, h as u32, d);
     let code = DescriptorCode::default_for(d);
     let mut m = MatchSet::default();
-    let step = |pp: &mut PostProcess, a: &mut Features, b: &mut Features, m: &mut MatchSet| {
+    // models.colour_histogram's part of the global descriptor, on a frame-sized image.
+    let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 37 % 251) as u8).collect();
+    let mut colour = [0.0f32; runtime::features::COLOUR_BINS];
+    let mut step = |pp: &mut PostProcess, a: &mut Features, b: &mut Features, m: &mut MatchSet| {
         let (l, hm, f) = &frames[0];
         pp.run(l, hm, f, a).unwrap();
         let (l, hm, f) = &frames[1];
         pp.run(l, hm, f, b).unwrap();
         match_features(a, b, &code, DEFAULT_RATIO, m);
+        runtime::features::colour_histogram_into(&rgb, 0.5, &mut colour);
     };
     step(&mut pp, &mut a, &mut b, &mut m); // warm-up
     if max_keypoints == 48 {
@@ -102,7 +106,7 @@ fn post_process_and_match_without_allocating(max_keypoints: usize) {
     let dt = t0.elapsed().as_secs_f64() * 1e3 / 1000.0;
     let allocs = allocs() - before;
     println!(
-        "post-process x2 + match, {} keypoints: {dt:.3} ms per step (random outputs, many peaks)",
+        "post-process x2 + match + colour histogram, {} keypoints: {dt:.3} ms per step (random outputs, many peaks)",
         a.keypoints.len()
     );
     assert_eq!(

@@ -137,6 +137,11 @@ pub struct ModelsConfig {
     /// keeps the 48 most distinctive, so the policy's input stays 48 rows. A policy runs
     /// with the value it was trained with (`kprl-train --keypoints`).
     pub keypoints: i64,
+    /// Append the frame's 512-bin colour histogram to an ONNX extractor's global
+    /// descriptor (`runtime::features::colour_histogram_into`). A policy runs with the
+    /// value it was trained with (`kprl-train --colour-histogram`, metadata
+    /// `kprl.colour_histogram`).
+    pub colour_histogram: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -211,6 +216,7 @@ impl Default for ModelsConfig {
             input_height: 120,
             extractor_upsample: 1,
             keypoints: crate::features::MAX_KEYPOINTS as i64,
+            colour_histogram: false,
         }
     }
 }

@@ -267,6 +267,30 @@ pub fn match_features(
     }
 }
 
+/// Bins of [`colour_histogram_into`]: 8 levels per RGB channel.
+pub const COLOUR_BINS: usize = 512;
+
+/// Joint RGB histogram of `rgb` (8 levels per channel, 512 bins), square-rooted (the
+/// Hellinger kernel: cosine similarity of two such vectors is the Bhattacharyya coefficient
+/// of the colour distributions) and scaled to norm `norm`. Added to the global descriptor
+/// with `models.colour_histogram`: in our scenes XFeat-VLAD's distance to the goal stops
+/// growing beyond ~2 m, the colour histogram's keeps growing to 6 m (`cargo run --release
+/// --example global_signal`), so the global branch can tell nearer from farther there.
+/// Never allocates; `rgb` is RGB8, any length divisible by 3.
+pub fn colour_histogram_into(rgb: &[u8], norm: f32, out: &mut [f32; COLOUR_BINS]) {
+    let mut counts = [0u32; COLOUR_BINS];
+    for p in rgb.chunks_exact(3) {
+        let bin = ((p[0] >> 5) as usize) << 6 | ((p[1] >> 5) as usize) << 3 | (p[2] >> 5) as usize;
+        counts[bin] += 1;
+    }
+    // sum(sqrt(c)^2) = pixel count, so the norm is known without a second pass.
+    let pixels = (rgb.len() / 3).max(1) as f32;
+    let scale = norm / pixels.sqrt();
+    for (o, &c) in out.iter_mut().zip(&counts) {
+        *o = (c as f32).sqrt() * scale;
+    }
+}
+
 /// Cosine distance `1 - cos(a, b)`, in [0, 2]; 1 when either vector is zero.
 pub fn cosine_distance(a: &[f32], b: &[f32]) -> f32 {
     let (mut ab, mut aa, mut bb) = (0.0f32, 0.0f32, 0.0f32);
@@ -319,6 +343,29 @@ pub fn self_supervised_reward(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn colour_histogram_is_a_unit_hellinger_vector() {
+        use super::{colour_histogram_into, cosine_distance, COLOUR_BINS};
+        // 3 red pixels, 1 blue one.
+        let rgb = [255, 0, 0, 250, 10, 0, 230, 31, 20, 0, 0, 255];
+        let mut h = [0.0f32; COLOUR_BINS];
+        colour_histogram_into(&rgb, 1.0, &mut h);
+        let red = 7 << 6;
+        let blue = 7;
+        assert!((h[red] - (3.0f32 / 4.0).sqrt()).abs() < 1e-6, "{}", h[red]);
+        assert!((h[blue] - 0.5).abs() < 1e-6);
+        assert_eq!(h.iter().filter(|&&v| v > 0.0).count(), 2);
+        let n: f32 = h.iter().map(|v| v * v).sum();
+        assert!((n - 1.0).abs() < 1e-6);
+        // Same colours in another arrangement: identical; other colours: orthogonal.
+        let mut h2 = [0.0f32; COLOUR_BINS];
+        colour_histogram_into(&[0, 0, 255, 255, 0, 0, 255, 0, 0, 255, 0, 0], 1.0, &mut h2);
+        assert!(cosine_distance(&h, &h2) < 1e-6);
+        colour_histogram_into(&[0, 255, 0, 0, 255, 0], 0.5, &mut h2);
+        assert!((cosine_distance(&h, &h2) - 1.0).abs() < 1e-6);
+        assert!((h2.iter().map(|v| v * v).sum::<f32>() - 0.25).abs() < 1e-6);
+    }
+
     use super::*;
 
     fn feats(points: &[(f32, f32, [f32; 4])]) -> Box<Features> {

@@ -32,7 +32,8 @@ use tract_onnx::tract_core::plan::SimpleState;
 use tract_onnx::tract_hir::infer::Factoid;
 
 use crate::features::{
-    Features, Keypoint, MAX_DESC_DIM, MAX_DETECT, MAX_GLOBAL_DIM, MAX_KEYPOINTS,
+    colour_histogram_into, Features, Keypoint, COLOUR_BINS, MAX_DESC_DIM, MAX_DETECT,
+    MAX_GLOBAL_DIM, MAX_KEYPOINTS,
 };
 use crate::msg::Frame;
 use crate::perception::{Extractor, PerceptionError};
@@ -100,6 +101,11 @@ pub struct OnnxExtractorConfig {
     pub max_keypoints: usize,
     /// Overrides the name from the file's metadata (e.g. "xfeat-int8").
     pub name: Option<String>,
+    /// Appends the frame's colour histogram ([`crate::features::colour_histogram_into`],
+    /// 512-d) to the global descriptor: `global = [g_file, h] / sqrt(2)` with both parts
+    /// unit-norm, so `cos_dist` is the mean of the two parts' distances (`h` alone when the
+    /// file has no global output). `models.colour_histogram`.
+    pub colour_histogram: bool,
 }
 
 impl Default for OnnxExtractorConfig {
@@ -110,6 +116,7 @@ impl Default for OnnxExtractorConfig {
             nms_radius: 2,
             max_keypoints: MAX_KEYPOINTS,
             name: None,
+            colour_histogram: false,
         }
     }
 }
@@ -515,6 +522,9 @@ pub struct OnnxExtractor {
     /// The graph input.
     gray: Vec<f32>,
     post: PostProcess,
+    /// `models.colour_histogram`; `colour` is its reused buffer.
+    colour_histogram: bool,
+    colour: [f32; COLOUR_BINS],
 }
 
 impl std::fmt::Debug for OnnxExtractor {
@@ -731,6 +741,21 @@ impl OnnxExtractor {
             .clone()
             .or_else(|| meta(contract::META_NAME))
             .unwrap_or_else(|| "onnx".to_string());
+        if cfg.colour_histogram {
+            global_dim += COLOUR_BINS;
+            if global_dim > MAX_GLOBAL_DIM {
+                return Err(LoadError::Shape {
+                    path: p,
+                    name: contract::OUT_GLOBAL,
+                    expected: format!(
+                        "f32 [1, G <= {}] with models.colour_histogram",
+                        MAX_GLOBAL_DIM - COLOUR_BINS
+                    ),
+                    got: format!("[1, {}]", global_dim - COLOUR_BINS),
+                });
+            }
+        }
+        let colour_histogram = cfg.colour_histogram;
         let post = PostProcess::new(w, h, desc_dim, cfg.clone())?;
         let s = cfg.upsample;
         Ok(OnnxExtractor {
@@ -749,6 +774,8 @@ impl OnnxExtractor {
             },
             gray: vec![0.0; w * h],
             post,
+            colour_histogram,
+            colour: [0.0; COLOUR_BINS],
         })
     }
 
@@ -819,12 +846,30 @@ impl Extractor for OnnxExtractor {
         };
         let (logits, heat, feats) = (get(0)?, get(1)?, get(2)?);
         self.post.run(logits, heat, feats, out)?;
-        if self.outputs[3].is_some() {
+        out.global.clear();
+        let has_file_global = self.outputs[3].is_some();
+        let part_norm = if has_file_global && self.colour_histogram {
+            std::f32::consts::FRAC_1_SQRT_2
+        } else {
+            1.0
+        };
+        if has_file_global {
             let g = get(3)?;
-            out.global.clear();
-            let _ = out
-                .global
-                .extend_from_slice(&g[..g.len().min(MAX_GLOBAL_DIM)]);
+            let g = &g[..g.len().min(MAX_GLOBAL_DIM)];
+            let _ = if part_norm == 1.0 {
+                out.global.extend_from_slice(g)
+            } else {
+                let n = g.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+                let k = part_norm / n;
+                for v in g {
+                    let _ = out.global.push(v * k);
+                }
+                Ok(())
+            };
+        }
+        if self.colour_histogram {
+            colour_histogram_into(&frame.rgb, part_norm, &mut self.colour);
+            let _ = out.global.extend_from_slice(&self.colour);
         }
         Ok(())
     }

@@ -67,6 +67,9 @@ pub mod contract {
     /// Optional: the matcher's Lowe ratio during training (`control.match_ratio`); absent
     /// means 0.8.
     pub const META_MATCH_RATIO: &str = "kprl.match_ratio";
+    /// Optional: `"true"` when the global descriptor carried the colour histogram during
+    /// training (`models.colour_histogram`); absent means `"false"`.
+    pub const META_COLOUR_HISTOGRAM: &str = "kprl.colour_histogram";
 }
 
 /// How the policy's observations were made during training. The match rows and n_match
@@ -75,6 +78,9 @@ pub mod contract {
 pub struct TrainedObservation {
     pub keypoints: usize,
     pub match_ratio: f32,
+    /// The global descriptor carried the frame's colour histogram
+    /// (`models.colour_histogram`).
+    pub colour_histogram: bool,
 }
 
 impl Default for TrainedObservation {
@@ -82,16 +88,21 @@ impl Default for TrainedObservation {
         TrainedObservation {
             keypoints: crate::features::MAX_KEYPOINTS,
             match_ratio: crate::features::DEFAULT_RATIO,
+            colour_histogram: false,
         }
     }
 }
 
 impl TrainedObservation {
     /// The metadata entries an exporter writes.
-    pub fn metadata(&self) -> [(&'static str, String); 2] {
+    pub fn metadata(&self) -> [(&'static str, String); 3] {
         [
             (contract::META_KEYPOINTS, self.keypoints.to_string()),
             (contract::META_MATCH_RATIO, self.match_ratio.to_string()),
+            (
+                contract::META_COLOUR_HISTOGRAM,
+                self.colour_histogram.to_string(),
+            ),
         ]
     }
 }
@@ -248,6 +259,19 @@ impl OnnxPolicy {
                         path: p,
                         key: contract::META_MATCH_RATIO,
                         msg: format!("{v:?}; allowed a number in (0, 1]"),
+                    })
+                }
+            };
+        }
+        if let Some(v) = meta(contract::META_COLOUR_HISTOGRAM) {
+            trained.colour_histogram = match v.trim() {
+                "true" => true,
+                "false" => false,
+                _ => {
+                    return Err(PolicyLoadError::Metadata {
+                        path: p,
+                        key: contract::META_COLOUR_HISTOGRAM,
+                        msg: format!("{v:?}; allowed \"true\" or \"false\""),
                     })
                 }
             };

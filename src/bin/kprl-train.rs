@@ -219,6 +219,10 @@ struct ExtractorArgs {
     #[arg(long, default_value_t = runtime::features::MAX_KEYPOINTS as u16,
           value_parser = clap::value_parser!(u16).range(1..=runtime::features::MAX_DETECT as i64))]
     keypoints: u16,
+    /// Append the frame's 512-bin colour histogram to the global descriptor, as the
+    /// runtime's `models.colour_histogram` (a distance signal beyond ~2 m in our scenes).
+    #[arg(long)]
+    colour_histogram: bool,
 }
 
 #[derive(clap::Args)]
@@ -289,6 +293,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
         }),
         extractor_upsample: a.ex.extractor_upsample as usize,
         keypoints: a.ex.keypoints as usize,
+        colour_histogram: a.ex.colour_histogram,
         env: EnvConfig {
             reward: match a.reward {
                 Reward::SelfSupervised => RewardKind::SelfSupervised,
@@ -331,11 +336,13 @@ fn environments(
     extractor: &Option<PathBuf>,
     upsample: usize,
     keypoints: u16,
+    colour_histogram: bool,
 ) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
     let ex_path = extractor_path(extractor)?;
     let ecfg = OnnxExtractorConfig {
         upsample,
         max_keypoints: keypoints as usize,
+        colour_histogram,
         ..OnnxExtractorConfig::default()
     };
     let probe = OnnxExtractor::load(&ex_path, &ecfg)
@@ -367,6 +374,7 @@ impl ExtractorArgs {
             &self.extractor,
             self.extractor_upsample as usize,
             self.keypoints,
+            self.colour_histogram,
         )
     }
 }
@@ -468,6 +476,7 @@ fn probe(p: ProbeArgs) -> Result<()> {
     cfg.env.max_steps = p.max_steps;
     cfg.extractor_upsample = p.ex.extractor_upsample as usize;
     cfg.keypoints = p.ex.keypoints as usize;
+    cfg.colour_histogram = p.ex.colour_histogram;
     cfg.env.privileged_goal = p.privileged_goal;
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut trainer =
@@ -684,6 +693,7 @@ fn export(dir: &Path) -> Result<()> {
         &runtime::onnx_policy::TrainedObservation {
             keypoints: cfg.keypoints,
             match_ratio: cfg.env.match_ratio,
+            colour_histogram: cfg.colour_histogram,
         },
     )
     .with_context(|| format!("exporting {}", dir.display()))?;

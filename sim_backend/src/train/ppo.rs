@@ -30,6 +30,10 @@ pub struct TrainConfig {
     /// deploying runtime must match; recorded, not used by the trainer).
     #[serde(default = "paper_keypoints")]
     pub keypoints: usize,
+    /// Whether the environments' extractor appended the colour histogram to the global
+    /// descriptor (`models.colour_histogram` of the deploying runtime must match; recorded).
+    #[serde(default)]
+    pub colour_histogram: bool,
     pub seed: u64,
     /// Total environment frames (policy steps) to train for.
     pub frames: u64,
