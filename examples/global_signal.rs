@@ -1,10 +1,16 @@
-//! Research: which global descriptor says "nearer" at 2-5 m in our scenes?
-//! Renders views around training-scene goals and prints, per descriptor, the median
-//! distance to the goal's descriptor by geodesic distance (facing within 20 deg), plus
-//! AUCs between distance bins. `cargo run --release --example global_signal`.
+//! Research: which global descriptor says "nearer" at 2-5 m from the goal in our scenes?
+//!
+//! Renders views around goals of the 8 training scenes (within 5 m, heading within 90 deg
+//! of the goal's) and prints, per candidate descriptor, the median cosine distance to the
+//! goal view's descriptor by geodesic distance (views facing within 20 deg of the goal's
+//! heading), and AUCs: how often a nearer view is closer in descriptor space than a farther
+//! one (0.5 = no signal), and how often facing the goal's way beats facing away.
+//!
+//! `cargo run --release --example global_signal [GOALS_PER_SCENE]` (default 20: 6,400 views,
+//! ~30 s). What it found is in README "Why (session 7)".
 use std::sync::Arc;
 
-use runtime::features::{cosine_distance, Features};
+use runtime::features::{colour_histogram_into, cosine_distance, Features, COLOUR_BINS};
 use runtime::msg::Frame;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
@@ -47,8 +53,11 @@ fn tiny(f: &Frame, gw: usize, gh: usize, gray: bool) -> Vec<f32> {
     v
 }
 
+/// The runtime's histogram (`models.colour_histogram`).
 fn hist(f: &Frame) -> Vec<f32> {
-    hist_bands(f, 0, 1)
+    let mut h = [0.0f32; COLOUR_BINS];
+    colour_histogram_into(&f.rgb, 1.0, &mut h);
+    h.to_vec()
 }
 
 /// Per vertical band (of `bands`), a joint RGB histogram with 2^bits levels per channel
@@ -81,12 +90,6 @@ fn cat(a: &[f32], b: &[f32], wb: f32) -> Vec<f32> {
         .collect()
 }
 
-#[allow(dead_code)]
-/// Column profile: per image column band, mean RGB (layout along the horizon).
-fn columns(f: &Frame, bands: usize) -> Vec<f32> {
-    tiny(f, bands, 3, false)
-}
-
 const NAMES: [&str; 9] = [
     "vlad",
     "tiny8x6",
@@ -106,7 +109,6 @@ fn descs(f: &Frame, feats: &Features) -> Vec<Vec<f32>> {
         hist(f),
         hist_bands(f, 1, 1),
         hist_bands(f, 0, 3),
-        hist_bands(f, 1, 3),
         hist_bands(f, 1, 6),
         cat(&feats.global, &hist(f), 1.0),
         cat(&feats.global, &hist_bands(f, 1, 3), 1.0),

@@ -14,7 +14,7 @@ use runtime::features::COLOUR_BINS;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::onnx_policy::{OnnxPolicy, PolicyLoadError, TrainedObservation};
 use runtime::perception::Extractor;
-use runtime::placeholder::{PatchExtractor, ServoPolicy};
+use runtime::placeholder::{PatchExtractor, ScanServoPolicy, ServoPolicy};
 use runtime::policy::Policy;
 
 use crate::xfeat_files::{ensure_xfeat, repo_root};
@@ -43,12 +43,13 @@ pub fn extractor_file(name: &str) -> Result<Option<PathBuf>> {
 pub fn policy_file(name: &str) -> Result<Option<PathBuf>> {
     let shipped = |f: &str| repo_root().join(POLICY_DIR).join(f);
     match name {
-        "builtin:servo" => Ok(None),
+        "builtin:servo" | "builtin:scan-servo" => Ok(None),
         "keypointrl" => Ok(Some(shipped(POLICY_F32_FILE))),
         "keypointrl-int8" => Ok(Some(shipped(POLICY_INT8_FILE))),
         other if other.starts_with("builtin:") => bail!(
             "models.policy = {other:?}: unknown builtin; use \"keypointrl\", \
-             \"keypointrl-int8\", \"builtin:servo\" or a path to an ONNX file"
+             \"keypointrl-int8\", \"builtin:servo\", \"builtin:scan-servo\" or a path to an ONNX \
+             file"
         ),
         path => Ok(Some(PathBuf::from(path))),
     }
@@ -90,6 +91,9 @@ pub fn build_extractor(cfg: &Config) -> Result<Box<dyn Extractor>> {
 /// descriptors.
 pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> {
     let Some(path) = policy_file(&cfg.models.policy)? else {
+        if cfg.models.policy == "builtin:scan-servo" {
+            return Ok(Box::new(ScanServoPolicy::default()));
+        }
         return Ok(Box::new(ServoPolicy::default()));
     };
     if !path.exists() {

@@ -585,6 +585,20 @@ mod tests {
     }
 
     #[test]
+    fn colour_histogram_is_a_boolean() {
+        assert!(!Config::default().models.colour_histogram);
+        let c = Config::from_toml_str("[models]\ncolour_histogram = true\n", "x").unwrap();
+        assert!(c.models.colour_histogram);
+        let msg = Config::from_toml_str("[models]\ncolour_histogram = 1\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("colour_histogram") && msg.contains("bool"),
+            "{msg}"
+        );
+    }
+
+    #[test]
     fn keypoints_is_range_checked() {
         assert_eq!(Config::default().models.keypoints, 48);
         let c = Config::from_toml_str("[models]\nkeypoints = 256\n", "x").unwrap();

@@ -269,10 +269,125 @@ impl Policy for ServoPolicy {
     }
 }
 
+/// PLACEHOLDER policy, a diagnostic: can the global descriptor alone lead the robot to the
+/// goal from where no keypoint matches? With at least 3 matches it is [`ServoPolicy`]. With
+/// fewer it scans: a full turn on the spot (31 left turns of ~11.5 degrees under the
+/// simulator's actuation model) noting `1 - cos_dist(g_obs, g_goal)` at each heading, turns
+/// back to the most similar heading, drives [`ScanServoPolicy::ADVANCE`] steps forward, and
+/// scans again. Slow by design (~50 steps per metre); under the oracle arrival check a scan
+/// passes through every heading, so its success rate says how often it gets within 1 m.
+#[derive(Default)]
+pub struct ScanServoPolicy {
+    servo: ServoPolicy,
+    /// Steps into the current scan (0 = not scanning).
+    scan_step: u32,
+    best_step: u32,
+    best_similarity: f32,
+    /// Left turns still to make to face the best heading, then forward steps to make.
+    turns_left: u32,
+    forward_left: u32,
+}
+
+impl ScanServoPolicy {
+    pub const NAME: &'static str = "placeholder-scan-servo";
+    /// Left turns in one scan (~360 degrees).
+    pub const SCAN_TURNS: u32 = 31;
+    /// Forward steps (0.25 m each) between scans.
+    pub const ADVANCE: u32 = 4;
+}
+
+impl Policy for ScanServoPolicy {
+    fn name(&self) -> &str {
+        Self::NAME
+    }
+    fn reset(&mut self) {
+        *self = ScanServoPolicy::default();
+    }
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        if input.matches.n_match() >= 3 {
+            (self.scan_step, self.turns_left, self.forward_left) = (0, 0, 0);
+            return self.servo.step(input, out);
+        }
+        let action = if self.turns_left > 0 {
+            self.turns_left -= 1;
+            Action::TurnLeft
+        } else if self.forward_left > 0 {
+            self.forward_left -= 1;
+            Action::Forward
+        } else {
+            let similarity = 1.0 - crate::features::cosine_distance(input.g_obs, input.g_goal);
+            if self.scan_step == 0 || similarity > self.best_similarity {
+                (self.best_step, self.best_similarity) = (self.scan_step, similarity);
+            }
+            if self.scan_step < Self::SCAN_TURNS {
+                self.scan_step += 1;
+                Action::TurnLeft
+            } else {
+                // Back where the scan began: turn to the best heading, then advance.
+                self.scan_step = 0;
+                self.turns_left = self.best_step;
+                self.forward_left = Self::ADVANCE;
+                if self.turns_left > 0 {
+                    self.turns_left -= 1;
+                    Action::TurnLeft
+                } else {
+                    self.forward_left -= 1;
+                    Action::Forward
+                }
+            }
+        };
+        out.logits = [0.0; Action::COUNT];
+        out.logits[action.index()] = 1.0;
+        out.value = 0.0;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::features::{match_features, DescriptorCode, MatchSet};
+
+    /// Without matches: 31 left turns noting the similarity, back to the most similar
+    /// heading, 4 steps forward, then the next scan.
+    #[test]
+    fn scan_servo_turns_to_the_most_similar_heading_and_advances() {
+        use crate::policy::{Policy, PolicyInput, PolicyOutput};
+        let mut p = ScanServoPolicy::default();
+        let m = MatchSet::default();
+        let goal = [1.0f32, 0.0];
+        let mut out = PolicyOutput::default();
+        let mut actions = Vec::new();
+        for step in 0..(ScanServoPolicy::SCAN_TURNS + 7 + ScanServoPolicy::ADVANCE) {
+            // Most similar 7 turns into the scan.
+            let obs = if step == 7 { [1.0f32, 0.1] } else { [0.0, 1.0] };
+            let input = PolicyInput {
+                matches: &m,
+                g_obs: &obs,
+                g_goal: &goal,
+                w_global: 1.0,
+            };
+            p.step(&input, &mut out).unwrap();
+            actions.push(out.greedy_action());
+        }
+        let turns = ScanServoPolicy::SCAN_TURNS as usize;
+        assert!(actions[..turns].iter().all(|&a| a == Action::TurnLeft));
+        // Step `turns` ends the scan: 7 turns back to the best heading, then forward.
+        assert!(actions[turns..turns + 7]
+            .iter()
+            .all(|&a| a == Action::TurnLeft));
+        assert!(actions[turns + 7..].iter().all(|&a| a == Action::Forward));
+        assert_eq!(actions.len(), turns + 7 + 4);
+        // Then a new scan begins.
+        let input = PolicyInput {
+            matches: &m,
+            g_obs: &[0.0, 1.0],
+            g_goal: &goal,
+            w_global: 1.0,
+        };
+        p.step(&input, &mut out).unwrap();
+        assert_eq!(out.greedy_action(), Action::TurnLeft);
+    }
 
     /// A deterministic textured image: overlapping rectangles of pseudo-random grey levels.
     pub(crate) fn textured(w: u32, h: u32, shift_x: i32) -> Frame {

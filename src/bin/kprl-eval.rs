@@ -38,6 +38,11 @@ struct Cli {
     /// Robot config (TOML) for the loop settings.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// `NAME=CONFIG`: the row `NAME` (of `--algo`) runs with this config file instead of
+    /// `--config`, e.g. a policy trained with `models.colour_histogram = true` beside ones
+    /// trained without; repeatable.
+    #[arg(long = "row-config")]
+    row_configs: Vec<String>,
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Write all results (per episode) as JSON here.
@@ -98,6 +103,18 @@ fn try_main() -> Result<()> {
             })
             .collect::<Result<_>>()?
     };
+    let mut row_cfg = std::collections::HashMap::new();
+    for rc in &cli.row_configs {
+        let (name, file) = rc
+            .split_once('=')
+            .with_context(|| format!("--row-config {rc:?}: expected NAME=CONFIG"))?;
+        if !algos.iter().any(|(n, _)| n == name) {
+            bail!("--row-config {rc:?}: no --algo is named {name:?}");
+        }
+        let c = Config::from_file(std::path::Path::new(file))
+            .with_context(|| format!("loading {file}"))?;
+        row_cfg.insert(name.to_string(), c);
+    }
     let reward = RewardConfig {
         w_match: cli.w_match,
         r_success: cli.r_success,
@@ -118,8 +135,14 @@ fn try_main() -> Result<()> {
                 arrival,
             };
             let t0 = std::time::Instant::now();
-            let r = evaluate(&spec, &cfg, &eps, cli.threads, reward)
-                .with_context(|| format!("evaluating {name}"))?;
+            let r = evaluate(
+                &spec,
+                row_cfg.get(name).unwrap_or(&cfg),
+                &eps,
+                cli.threads,
+                reward,
+            )
+            .with_context(|| format!("evaluating {name}"))?;
             eprintln!(
                 "kprl-eval: {name} ({}): SR {:.3} SPL {:.3} on {} episodes in {:.0} s",
                 arrival.describe(),
