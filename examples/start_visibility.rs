@@ -1,0 +1,186 @@
+//! Research: from an episode's start position, is the goal view recognisable at all?
+//!
+//! For each held-out episode (`models/eval/test_episodes.json`), renders the start position
+//! at 36 headings (10 degree steps), matches each view against the goal view (the runtime's
+//! extractor and matcher) and notes the best n_match and the best global similarity's
+//! heading error to the direction of the goal. Also the geodesic / straight-line distance
+//! ratio (1 = the goal is straight ahead once the robot faces it). A policy that "turns
+//! until it sees the goal, then drives" can only work where some heading matches.
+//!
+//! `cargo run --release --example start_visibility [--colour-histogram] [--keypoints N]
+//! [--extractor FILE]` (~1 min; the render size is the extractor's input size).
+use std::sync::Arc;
+
+use runtime::features::{cosine_distance, match_features, DescriptorCode, Features, MatchSet};
+use runtime::msg::Frame;
+use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
+use runtime::perception::Extractor;
+use sim_backend::motion::{wrap_angle, Pose};
+use sim_backend::render::Renderer;
+use sim_backend::scene::CAMERA_HEIGHT;
+use sim_backend::{EpisodeSet, Scene, SimBackend, SimConfig};
+
+/// The simulator's pinhole camera (HFOV 90 degrees, principal point at the centre).
+struct Pinhole {
+    f: f64,
+    cx: f64,
+    cy: f64,
+}
+
+impl Pinhole {
+    fn back_project(&self, pose: Pose, u: f64, v: f64, z: f64) -> [f64; 3] {
+        let s = (self.cx - u) / self.f;
+        let (sin, cos) = pose.yaw.sin_cos();
+        [
+            pose.x + z * cos - z * s * sin,
+            pose.y + z * sin + z * s * cos,
+            CAMERA_HEIGHT as f64 - (v - self.cy) * z / self.f,
+        ]
+    }
+    fn project(&self, pose: Pose, p: [f64; 3]) -> Option<(f64, f64, f64)> {
+        let (sin, cos) = pose.yaw.sin_cos();
+        let (dx, dy) = (p[0] - pose.x, p[1] - pose.y);
+        let z = dx * cos + dy * sin;
+        let lat = -dx * sin + dy * cos;
+        if z < 0.05 {
+            return None;
+        }
+        Some((self.cx - self.f * lat / z, self.cy + self.f * (CAMERA_HEIGHT as f64 - p[2]) / z, z))
+    }
+}
+
+/// Share of the goal view's pixels (a 4-px grid) that are visible, unoccluded, from `pose`.
+fn covisible(cam: &Pinhole, w: usize, h: usize, goal: Pose, gd: &[f32], pose: Pose, d: &[f32]) -> f64 {
+    let (mut seen, mut all) = (0usize, 0usize);
+    for r in (2..h - 2).step_by(4) {
+        for c in (2..w - 2).step_by(4) {
+            all += 1;
+            let p = cam.back_project(goal, c as f64 + 0.5, r as f64 + 0.5, gd[r * w + c] as f64);
+            let Some((u, v, z)) = cam.project(pose, p) else {
+                continue;
+            };
+            if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
+                continue;
+            }
+            if (d[v as usize * w + u as usize] as f64) >= z * 0.95 {
+                seen += 1;
+            }
+        }
+    }
+    seen as f64 / all.max(1) as f64
+}
+
+fn main() -> anyhow::Result<()> {
+    let root = kprl::xfeat_files::repo_root();
+    let args: Vec<String> = std::env::args().collect();
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1).cloned())
+    };
+    let path = match value("--extractor") {
+        Some(p) => std::path::PathBuf::from(p),
+        None => kprl::xfeat_files::ensure_xfeat(&root)?.0,
+    };
+    let colour = args.iter().any(|a| a == "--colour-histogram");
+    let max_keypoints = value("--keypoints").map_or(Ok(48), |k| k.parse())?;
+    let mut ex = OnnxExtractor::load(
+        &path,
+        &OnnxExtractorConfig {
+            colour_histogram: colour,
+            max_keypoints,
+            ..OnnxExtractorConfig::default()
+        },
+    )?;
+    let (w, h) = ex.input_size();
+    let d = ex.desc_dim();
+    let set = EpisodeSet::load(&root.join("models/eval/test_episodes.json"))?;
+    let cfg = SimConfig {
+        width: w,
+        height: h,
+        noise: false,
+        seed: 1,
+        ..SimConfig::default()
+    };
+    let mut frame = Frame::new(w, h);
+    let mut goal = Features::boxed(w, h, d);
+    let mut obs = Features::boxed(w, h, d);
+    let mut m = MatchSet::default();
+    let code = DescriptorCode::default_for(d);
+    let mut best_n = Vec::new();
+    let mut glob_err = Vec::new();
+    let mut ratio = Vec::new();
+    let mut scene_cache: Option<(u64, Arc<Scene>)> = None;
+    let renderer = Renderer::new(w, h);
+    let cam = Pinhole {
+        f: renderer.focal_px() as f64,
+        cx: w as f64 / 2.0,
+        cy: h as f64 / 2.0,
+    };
+    let (wu, hu) = (w as usize, h as usize);
+    let (mut goal_depth, mut depth) = (vec![0f32; wu * hu], vec![0f32; wu * hu]);
+    let mut covis = Vec::new();
+    for ep in &set.episodes {
+        let scene = match &scene_cache {
+            Some((s, sc)) if *s == ep.scene_seed => sc.clone(),
+            _ => {
+                let sc = Arc::new(Scene::generate(ep.scene_seed));
+                scene_cache = Some((ep.scene_seed, sc.clone()));
+                sc
+            }
+        };
+        let sim = SimBackend::from_shared_scene(scene.clone(), cfg.clone());
+        sim.set_episode(ep)?;
+        renderer.render_with_depth(&scene, ep.goal, &mut frame, &mut goal_depth);
+        let mut best_covis = 0.0f64;
+        ex.extract(&frame, &mut goal)?;
+        let bearing = (ep.goal.y - ep.start.y).atan2(ep.goal.x - ep.start.x);
+        let (mut bn, mut bsim, mut byaw) = (0usize, f32::NEG_INFINITY, 0.0f64);
+        for k in 0..36 {
+            let yaw = (k as f64 * 10.0).to_radians();
+            let pose = Pose::new(ep.start.x, ep.start.y, yaw);
+            renderer.render_with_depth(&scene, pose, &mut frame, &mut depth);
+            best_covis = best_covis.max(covisible(&cam, wu, hu, ep.goal, &goal_depth, pose, &depth));
+            ex.extract(&frame, &mut obs)?;
+            match_features(&obs, &goal, &code, 0.8, &mut m);
+            bn = bn.max(m.n_match());
+            let s = 1.0 - cosine_distance(&obs.global, &goal.global);
+            if s > bsim {
+                (bsim, byaw) = (s, yaw);
+            }
+        }
+        best_n.push(bn);
+        covis.push(best_covis);
+        glob_err.push(wrap_angle(byaw - bearing).abs().to_degrees());
+        let euclid = (ep.goal.x - ep.start.x).hypot(ep.goal.y - ep.start.y);
+        ratio.push(ep.geodesic_m / euclid.max(1e-6));
+    }
+    let n = best_n.len() as f64;
+    let frac = |f: &dyn Fn(usize) -> bool| (0..best_n.len()).filter(|&i| f(i)).count() as f64 / n;
+    println!(
+        "{} episodes ({}, {w}x{h}, {max_keypoints} keypoints): best n_match over 36 start headings >= 3: {:.3}, >= 5: {:.3}, >= 10: {:.3}, >= 15: {:.3}",
+        best_n.len(),
+        if colour { "VLAD + colour" } else { "VLAD" },
+        frac(&|i| best_n[i] >= 3),
+        frac(&|i| best_n[i] >= 5),
+        frac(&|i| best_n[i] >= 10),
+        frac(&|i| best_n[i] >= 15)
+    );
+    let cf = |t: f64| covis.iter().filter(|&&c| c >= t).count() as f64 / n;
+    println!(
+        "goal view's surfaces visible from the start at the best heading (renderer depth): >= 10 %: {:.3}, >= 30 %: {:.3}, >= 50 %: {:.3}",
+        cf(0.1),
+        cf(0.3),
+        cf(0.5)
+    );
+    println!(
+        "most similar global heading within 30 deg of the goal's direction: {:.3} (chance 0.167)",
+        frac(&|i| glob_err[i] <= 30.0)
+    );
+    println!(
+        "geodesic / straight-line <= 1.05 (straight path once facing it): {:.3}; <= 1.2: {:.3}",
+        frac(&|i| ratio[i] <= 1.05),
+        frac(&|i| ratio[i] <= 1.2)
+    );
+    Ok(())
+}
