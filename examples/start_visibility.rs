@@ -8,7 +8,8 @@
 //! until it sees the goal, then drives" can only work where some heading matches.
 //!
 //! `cargo run --release --example start_visibility [--colour-histogram] [--keypoints N]
-//! [--extractor FILE]` (~1 min; the render size is the extractor's input size).
+//! [--extractor FILE] [--obs-zoom Z]...` (~1 min; the render size is the extractor's input
+//! size).
 use std::sync::Arc;
 
 use runtime::features::{cosine_distance, match_features, DescriptorCode, Features, MatchSet};
@@ -107,6 +108,14 @@ fn main() -> anyhow::Result<()> {
     let mut obs = Features::boxed(w, h, d);
     let mut m = MatchSet::default();
     let code = DescriptorCode::default_for(d);
+    // Observation zooms (`--obs-zoom Z`, repeatable): also match the centre 1/Z of each view,
+    // scaled up, against the goal — the goal's surfaces look Z times smaller from farther.
+    let zooms: Vec<f32> = args
+        .windows(2)
+        .filter(|p| p[0] == "--obs-zoom")
+        .map(|p| p[1].parse())
+        .collect::<Result<_, _>>()?;
+    let mut zoomed = Frame::new(w, h);
     let mut best_n = Vec::new();
     let mut glob_err = Vec::new();
     let mut ratio = Vec::new();
@@ -144,6 +153,13 @@ fn main() -> anyhow::Result<()> {
             ex.extract(&frame, &mut obs)?;
             match_features(&obs, &goal, &code, 0.8, &mut m);
             bn = bn.max(m.n_match());
+            for &z in &zooms {
+                sim_backend::train::arrival::zoom_centre(&frame, z, &mut zoomed);
+                let mut zf = Features::boxed(w, h, d);
+                ex.extract(&zoomed, &mut zf)?;
+                match_features(&zf, &goal, &code, 0.8, &mut m);
+                bn = bn.max(m.n_match());
+            }
             let s = 1.0 - cosine_distance(&obs.global, &goal.global);
             if s > bsim {
                 (bsim, byaw) = (s, yaw);
@@ -158,7 +174,7 @@ fn main() -> anyhow::Result<()> {
     let n = best_n.len() as f64;
     let frac = |f: &dyn Fn(usize) -> bool| (0..best_n.len()).filter(|&i| f(i)).count() as f64 / n;
     println!(
-        "{} episodes ({}, {w}x{h}, {max_keypoints} keypoints): best n_match over 36 start headings >= 3: {:.3}, >= 5: {:.3}, >= 10: {:.3}, >= 15: {:.3}",
+        "{} episodes ({}, {w}x{h}, {max_keypoints} keypoints, observation zooms {zooms:?}): best n_match over 36 start headings >= 3: {:.3}, >= 5: {:.3}, >= 10: {:.3}, >= 15: {:.3}",
         best_n.len(),
         if colour { "VLAD + colour" } else { "VLAD" },
         frac(&|i| best_n[i] >= 3),

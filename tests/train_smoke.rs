@@ -25,6 +25,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
         arch: PolicyArch::new(gdim, Fusion::Paper),
         extractor_upsample: 1,
         keypoints: 48,
+        colour_histogram: false,
         env: EnvConfig {
             reward: RewardKind::SelfSupervised,
             reward_cfg: RewardConfig {
@@ -52,6 +53,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
         value_clip: 0.2,
         vf_coef: 0.5,
         bc_vf_coef: None,
+        ppo_bc_coef: 0.0,
         ent_coef: 0.01,
         max_grad_norm: 0.5,
         adam_eps: 1e-5,
@@ -186,6 +188,33 @@ fn imitation_without_value_loss_leaves_the_critic_alone() {
     assert_ne!(
         before, after,
         "the critic did not move with the default value loss"
+    );
+}
+
+/// `ppo_bc_coef > 0` keeps the imitation loss in PPO updates (reported as bc_loss, a
+/// cross-entropy of 3 actions weighted by the coefficient); by default PPO updates carry none.
+#[test]
+fn ppo_can_keep_the_imitation_loss() {
+    let ppo_bc = |coef: f32| {
+        let mut cfg = config(2048, 1024);
+        cfg.ppo_bc_coef = coef;
+        let mut t = Trainer::new(cfg, scenes(), factory(), None).unwrap();
+        let mut out = Vec::new();
+        while !t.done() {
+            let s = t.update().unwrap();
+            if s.phase == "ppo" {
+                out.push(s.bc_loss);
+            }
+        }
+        assert!(!out.is_empty());
+        out
+    };
+    assert!(ppo_bc(0.0).iter().all(|&l| l == 0.0));
+    // 0.5 x a cross-entropy between ~0.3 and ln 3.
+    assert!(
+        ppo_bc(0.5).iter().all(|&l| l > 0.1 && l < 0.56),
+        "{:?}",
+        ppo_bc(0.5)
     );
 }
 

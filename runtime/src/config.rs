@@ -121,7 +121,8 @@ pub struct ModelsConfig {
     /// `builtin:patch` (the placeholder patch extractor).
     pub extractor: String,
     /// Policy: `keypointrl` (default) / `keypointrl-int8` (the trained policy shipped in
-    /// `models/policy/`), a path to an ONNX policy file, or `builtin:servo` (placeholder).
+    /// `models/policy/`), a path to an ONNX policy file, or `builtin:servo` /
+    /// `builtin:scan-servo` (placeholders).
     pub policy: String,
     /// Model input size; camera frames are resized to it.
     pub input_width: i64,

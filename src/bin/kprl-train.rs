@@ -157,6 +157,10 @@ struct TrainArgs {
     /// trains the warm-up on the expert's labels alone.
     #[arg(long)]
     bc_value_coef: Option<f32>,
+    /// Keep the imitation loss (cross-entropy to the oracle's label on the network's own
+    /// states, times this weight) in the PPO loss after the warm-up; 0: pure PPO.
+    #[arg(long, default_value_t = 0.0)]
+    ppo_bc_coef: f32,
     /// Learner sanity check, not deployable: the network's first match row is the true goal
     /// pose relative to the robot instead of a match (use with --variant local-only). No
     /// ONNX file is exported.
@@ -324,6 +328,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
         value_clip: 0.2,
         vf_coef: 0.5,
         bc_vf_coef: a.bc_value_coef,
+        ppo_bc_coef: a.ppo_bc_coef,
         ent_coef: a.ent_coef,
         max_grad_norm: 0.5,
         adam_eps: 1e-5,

@@ -63,6 +63,11 @@ pub struct TrainConfig {
     /// 0 trains the warm-up on the expert's labels alone.
     #[serde(default)]
     pub bc_vf_coef: Option<f32>,
+    /// Weight of the imitation cross-entropy (to the oracle's label on the network's own
+    /// states) kept in the PPO loss after the warm-up; 0 = pure PPO. PPO alone erodes what
+    /// the warm-up taught (session 6's privileged check: 0.6 -> 0.28 training success).
+    #[serde(default)]
+    pub ppo_bc_coef: f32,
     pub ent_coef: f32,
     pub max_grad_norm: f32,
     pub adam_eps: f64,
@@ -732,7 +737,14 @@ impl Trainer {
             let v_clipped = (&old_v_t + (v - &old_v_t)?.clamp(-c.value_clip, c.value_clip)?)?;
             let vl_clip = (v_clipped - &ret_t)?.sqr()?;
             let vl = (vl_plain.maximum(&vl_clip)?.mean_all()? * 0.5)?;
-            (pl, vl, Tensor::zeros((), DType::F32, dev)?)
+            let bc = if c.ppo_bc_coef > 0.0 {
+                let e = Tensor::from_slice(expert, (m, 1), dev)?;
+                let ce = logp_all.gather(&e, 1)?.squeeze(1)?.neg()?.mean_all()?;
+                (ce * c.ppo_bc_coef as f64)?
+            } else {
+                Tensor::zeros((), DType::F32, dev)?
+            };
+            (pl, vl, bc)
         };
         let vf = if bc {
             c.bc_vf_coef.unwrap_or(c.vf_coef)
