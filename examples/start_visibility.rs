@@ -46,12 +46,24 @@ impl Pinhole {
         if z < 0.05 {
             return None;
         }
-        Some((self.cx - self.f * lat / z, self.cy + self.f * (CAMERA_HEIGHT as f64 - p[2]) / z, z))
+        Some((
+            self.cx - self.f * lat / z,
+            self.cy + self.f * (CAMERA_HEIGHT as f64 - p[2]) / z,
+            z,
+        ))
     }
 }
 
 /// Share of the goal view's pixels (a 4-px grid) that are visible, unoccluded, from `pose`.
-fn covisible(cam: &Pinhole, w: usize, h: usize, goal: Pose, gd: &[f32], pose: Pose, d: &[f32]) -> f64 {
+fn covisible(
+    cam: &Pinhole,
+    w: usize,
+    h: usize,
+    goal: Pose,
+    gd: &[f32],
+    pose: Pose,
+    d: &[f32],
+) -> f64 {
     let (mut seen, mut all) = (0usize, 0usize);
     for r in (2..h - 2).step_by(4) {
         for c in (2..w - 2).step_by(4) {
@@ -149,7 +161,8 @@ fn main() -> anyhow::Result<()> {
             let yaw = (k as f64 * 10.0).to_radians();
             let pose = Pose::new(ep.start.x, ep.start.y, yaw);
             renderer.render_with_depth(&scene, pose, &mut frame, &mut depth);
-            best_covis = best_covis.max(covisible(&cam, wu, hu, ep.goal, &goal_depth, pose, &depth));
+            best_covis =
+                best_covis.max(covisible(&cam, wu, hu, ep.goal, &goal_depth, pose, &depth));
             ex.extract(&frame, &mut obs)?;
             match_features(&obs, &goal, &code, 0.8, &mut m);
             bn = bn.max(m.n_match());
