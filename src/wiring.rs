@@ -113,8 +113,9 @@ pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> 
             let want = policy > extractor;
             bail!(
                 "models.policy = {:?} takes {policy}-d global descriptors and the extractor \
-                 gives {extractor}: the policy was trained {} the colour histogram (metadata \
-                 kprl.colour_histogram): set models.colour_histogram = {want}",
+                 gives {extractor}, a difference of the colour histogram's {COLOUR_BINS} bins: \
+                 if the policy was trained {} it (its metadata kprl.colour_histogram says), set \
+                 models.colour_histogram = {want}",
                 cfg.models.policy,
                 if want { "with" } else { "without" }
             )

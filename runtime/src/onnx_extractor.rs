@@ -856,16 +856,15 @@ impl Extractor for OnnxExtractor {
         if has_file_global {
             let g = get(3)?;
             let g = &g[..g.len().min(MAX_GLOBAL_DIM)];
-            let _ = if part_norm == 1.0 {
-                out.global.extend_from_slice(g)
+            // Scaled to norm `part_norm` (x 1.0, exact, without the histogram).
+            let k = if part_norm == 1.0 {
+                1.0
             } else {
-                let n = g.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-                let k = part_norm / n;
-                for v in g {
-                    let _ = out.global.push(v * k);
-                }
-                Ok(())
+                part_norm / g.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12)
             };
+            for v in g {
+                let _ = out.global.push(v * k);
+            }
         }
         if self.colour_histogram {
             colour_histogram_into(&frame.rgb, part_norm, &mut self.colour);
