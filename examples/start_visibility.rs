@@ -17,42 +17,8 @@ use runtime::msg::Frame;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
 use sim_backend::motion::{wrap_angle, Pose};
-use sim_backend::render::Renderer;
-use sim_backend::scene::CAMERA_HEIGHT;
+use sim_backend::render::{Pinhole, Renderer};
 use sim_backend::{EpisodeSet, Scene, SimBackend, SimConfig};
-
-/// The simulator's pinhole camera (HFOV 90 degrees, principal point at the centre).
-struct Pinhole {
-    f: f64,
-    cx: f64,
-    cy: f64,
-}
-
-impl Pinhole {
-    fn back_project(&self, pose: Pose, u: f64, v: f64, z: f64) -> [f64; 3] {
-        let s = (self.cx - u) / self.f;
-        let (sin, cos) = pose.yaw.sin_cos();
-        [
-            pose.x + z * cos - z * s * sin,
-            pose.y + z * sin + z * s * cos,
-            CAMERA_HEIGHT as f64 - (v - self.cy) * z / self.f,
-        ]
-    }
-    fn project(&self, pose: Pose, p: [f64; 3]) -> Option<(f64, f64, f64)> {
-        let (sin, cos) = pose.yaw.sin_cos();
-        let (dx, dy) = (p[0] - pose.x, p[1] - pose.y);
-        let z = dx * cos + dy * sin;
-        let lat = -dx * sin + dy * cos;
-        if z < 0.05 {
-            return None;
-        }
-        Some((
-            self.cx - self.f * lat / z,
-            self.cy + self.f * (CAMERA_HEIGHT as f64 - p[2]) / z,
-            z,
-        ))
-    }
-}
 
 /// Share of the goal view's pixels (a 4-px grid) that are visible, unoccluded, from `pose`.
 fn covisible(
@@ -133,11 +99,7 @@ fn main() -> anyhow::Result<()> {
     let mut ratio = Vec::new();
     let mut scene_cache: Option<(u64, Arc<Scene>)> = None;
     let renderer = Renderer::new(w, h);
-    let cam = Pinhole {
-        f: renderer.focal_px() as f64,
-        cx: w as f64 / 2.0,
-        cy: h as f64 / 2.0,
-    };
+    let cam = renderer.pinhole();
     let (wu, hu) = (w as usize, h as usize);
     let (mut goal_depth, mut depth) = (vec![0f32; wu * hu], vec![0f32; wu * hu]);
     let mut covis = Vec::new();

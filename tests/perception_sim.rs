@@ -58,7 +58,7 @@ use runtime::features::{
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
 use runtime::Frame;
-use sim_backend::render::{Renderer, HFOV_DEG};
+use sim_backend::render::{Pinhole, Renderer, HFOV_DEG};
 use sim_backend::rng::Rng;
 use sim_backend::scene::{AGENT_RADIUS, CAMERA_HEIGHT};
 use sim_backend::{Pose, Scene, TEST_SCENE_SEEDS};
@@ -204,51 +204,14 @@ fn load(path: &Path, upsample: usize) -> OnnxExtractor {
 // optical axis.
 // ---------------------------------------------------------------------------------------
 
-#[derive(Clone, Copy, Debug)]
-struct Pinhole {
-    f: f64,
-    cx: f64,
-    cy: f64,
-}
-
-impl Pinhole {
-    fn new(r: &Renderer) -> Self {
-        let f = (W as f64 / 2.0) / (HFOV_DEG as f64 / 2.0).to_radians().tan();
-        assert!(
-            (f - r.focal_px() as f64).abs() < 1e-3,
-            "focal {f} vs renderer"
-        );
-        Pinhole {
-            f,
-            cx: W as f64 / 2.0,
-            cy: H as f64 / 2.0,
-        }
-    }
-
-    /// World point (x, y, height) seen at continuous pixel (u, v) with z-depth `z`.
-    fn back_project(&self, pose: Pose, u: f64, v: f64, z: f64) -> [f64; 3] {
-        let s = (self.cx - u) / self.f;
-        let (sin, cos) = pose.yaw.sin_cos();
-        [
-            pose.x + z * cos - z * s * sin,
-            pose.y + z * sin + z * s * cos,
-            CAMERA_HEIGHT as f64 - (v - self.cy) * z / self.f,
-        ]
-    }
-
-    /// Continuous pixel (u, v) and z-depth of world point `p` from `pose` (None behind).
-    fn project(&self, pose: Pose, p: [f64; 3]) -> Option<(f64, f64, f64)> {
-        let (sin, cos) = pose.yaw.sin_cos();
-        let (dx, dy) = (p[0] - pose.x, p[1] - pose.y);
-        let z = dx * cos + dy * sin;
-        let lat = -dx * sin + dy * cos;
-        if z < 0.05 {
-            return None;
-        }
-        let u = self.cx - self.f * lat / z;
-        let v = self.cy + self.f * (CAMERA_HEIGHT as f64 - p[2]) / z;
-        Some((u, v, z))
-    }
+/// The renderer's pinhole model (`sim_backend::render::Pinhole`), its focal length checked
+/// against the HFOV.
+fn pinhole(r: &Renderer) -> Pinhole {
+    let cam = r.pinhole();
+    let f = (W as f64 / 2.0) / (HFOV_DEG as f64 / 2.0).to_radians().tan();
+    assert!((f - cam.f).abs() < 1e-3, "focal {f} vs renderer {}", cam.f);
+    assert_eq!((cam.cx, cam.cy), (W as f64 / 2.0, H as f64 / 2.0));
+    cam
 }
 
 /// One rendered view.
@@ -507,7 +470,7 @@ fn pose_pairs_in(r: &Renderer, seeds: &[u64], rng_base: u64) -> Vec<(u64, View, 
             let a = random_free_pose(&scene, r, &mut rng);
             if let Some(b) = (0..20).find_map(|_| {
                 moved(&scene, r, a.pose, &mut rng, (0.3, 0.8), (5.0, 20.0)).filter(|b| {
-                    let (_, vis, all) = depth_consistency(&Pinhole::new(r), &a, b);
+                    let (_, vis, all) = depth_consistency(&pinhole(r), &a, b);
                     vis as f64 >= MIN_COVISIBLE * all as f64
                 })
             }) {
@@ -542,7 +505,7 @@ fn reprojection(files: &ModelFiles) -> Reprojection {
 fn reprojection_on(files: &ModelFiles, pairs: &[(u64, View, View)], verbose: bool) -> Reprojection {
     let t0 = std::time::Instant::now();
     let r = Renderer::new(W, H);
-    let cam = Pinhole::new(&r);
+    let cam = pinhole(&r);
 
     // 1. The projection model agrees with the renderer's depth across views.
     let (mut ok, mut n) = (0, 0);

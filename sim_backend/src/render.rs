@@ -22,6 +22,44 @@ use crate::scene::{Scene, CAMERA_HEIGHT, CELL, WALL_HEIGHT};
 use crate::texture::{TexId, MIP_LEVELS, MIP_OFFSET, TEX_LOG2, TEX_STRIDE};
 use runtime::Frame;
 
+/// The renderer's camera: pinhole, HFOV [`HFOV_DEG`], principal point at the image centre,
+/// [`CAMERA_HEIGHT`] above the floor, looking along the pose's yaw (pixel `u` grows to the
+/// right, `v` down). For reprojection and covisibility checks against rendered depth.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pinhole {
+    /// Focal length in pixels.
+    pub f: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Pinhole {
+    /// World point (x, y, height) seen at continuous pixel (u, v) with z-depth `z`.
+    pub fn back_project(&self, pose: Pose, u: f64, v: f64, z: f64) -> [f64; 3] {
+        let s = (self.cx - u) / self.f;
+        let (sin, cos) = pose.yaw.sin_cos();
+        [
+            pose.x + z * cos - z * s * sin,
+            pose.y + z * sin + z * s * cos,
+            CAMERA_HEIGHT as f64 - (v - self.cy) * z / self.f,
+        ]
+    }
+
+    /// Continuous pixel (u, v) and z-depth of world point `p` from `pose` (None behind).
+    pub fn project(&self, pose: Pose, p: [f64; 3]) -> Option<(f64, f64, f64)> {
+        let (sin, cos) = pose.yaw.sin_cos();
+        let (dx, dy) = (p[0] - pose.x, p[1] - pose.y);
+        let z = dx * cos + dy * sin;
+        let lat = -dx * sin + dy * cos;
+        if z < 0.05 {
+            return None;
+        }
+        let u = self.cx - self.f * lat / z;
+        let v = self.cy + self.f * (CAMERA_HEIGHT as f64 - p[2]) / z;
+        Some((u, v, z))
+    }
+}
+
 /// Horizontal field of view in degrees.
 pub const HFOV_DEG: f32 = 90.0;
 /// Texels per metre of tiled materials at mip level 0.
@@ -167,6 +205,15 @@ impl Renderer {
     /// Focal length in pixels.
     pub fn focal_px(&self) -> f32 {
         self.focal
+    }
+
+    /// This renderer's camera as a pinhole model in world terms.
+    pub fn pinhole(&self) -> Pinhole {
+        Pinhole {
+            f: self.focal as f64,
+            cx: self.width as f64 / 2.0,
+            cy: self.height as f64 / 2.0,
+        }
     }
 
     /// Renders the view from `pose` into `out` (which must be `resolution()`; returns
