@@ -91,10 +91,10 @@ pub fn build_extractor(cfg: &Config) -> Result<Box<dyn Extractor>> {
 /// descriptors.
 pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> {
     let Some(path) = policy_file(&cfg.models.policy)? else {
-        if cfg.models.policy == "builtin:scan-servo" {
-            return Ok(Box::new(ScanServoPolicy::default()));
-        }
-        return Ok(Box::new(ServoPolicy::default()));
+        return Ok(match cfg.models.policy.as_str() {
+            "builtin:scan-servo" => Box::new(ScanServoPolicy::default()),
+            _ => Box::new(ServoPolicy::default()),
+        });
     };
     if !path.exists() {
         bail!(

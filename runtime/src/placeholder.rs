@@ -308,39 +308,39 @@ impl Policy for ScanServoPolicy {
             (self.scan_step, self.turns_left, self.forward_left) = (0, 0, 0);
             return self.servo.step(input, out);
         }
-        let action = if self.turns_left > 0 {
-            self.turns_left -= 1;
-            Action::TurnLeft
-        } else if self.forward_left > 0 {
-            self.forward_left -= 1;
-            Action::Forward
-        } else {
+        if self.turns_left == 0 && self.forward_left == 0 {
+            // Scanning: note this heading's similarity, then turn on or end the scan.
             let similarity = 1.0 - crate::features::cosine_distance(input.g_obs, input.g_goal);
             if self.scan_step == 0 || similarity > self.best_similarity {
                 (self.best_step, self.best_similarity) = (self.scan_step, similarity);
             }
             if self.scan_step < Self::SCAN_TURNS {
                 self.scan_step += 1;
-                Action::TurnLeft
-            } else {
-                // Back where the scan began: turn to the best heading, then advance.
-                self.scan_step = 0;
-                self.turns_left = self.best_step;
-                self.forward_left = Self::ADVANCE;
-                if self.turns_left > 0 {
-                    self.turns_left -= 1;
-                    Action::TurnLeft
-                } else {
-                    self.forward_left -= 1;
-                    Action::Forward
-                }
+                one_hot(Action::TurnLeft, out);
+                return Ok(());
             }
+            // Back where the scan began: turn to the best heading, then advance.
+            self.scan_step = 0;
+            self.turns_left = self.best_step;
+            self.forward_left = Self::ADVANCE;
+        }
+        let action = if self.turns_left > 0 {
+            self.turns_left -= 1;
+            Action::TurnLeft
+        } else {
+            self.forward_left -= 1;
+            Action::Forward
         };
-        out.logits = [0.0; Action::COUNT];
-        out.logits[action.index()] = 1.0;
-        out.value = 0.0;
+        one_hot(action, out);
         Ok(())
     }
+}
+
+/// `out` = certainty of `action` (the hand-written policies' output).
+fn one_hot(action: Action, out: &mut PolicyOutput) {
+    out.logits = [0.0; Action::COUNT];
+    out.logits[action.index()] = 1.0;
+    out.value = 0.0;
 }
 
 #[cfg(test)]

@@ -721,11 +721,14 @@ impl Trainer {
         let ratio =
             (logp_all.gather(&a, 1)?.squeeze(1)? - Tensor::from_slice(old_logp, m, dev)?)?.exp()?;
         let ratio_dev = (&ratio - 1.0)?.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
-        let (policy_loss, value_loss, bc_loss) = if bc {
+        // Cross-entropy to the oracle's labels (the warm-up's loss; `ppo_bc_coef` keeps it).
+        let imitation_ce = || -> CResult<Tensor> {
             let e = Tensor::from_slice(expert, (m, 1), dev)?;
-            let ce = logp_all.gather(&e, 1)?.squeeze(1)?.neg()?.mean_all()?;
+            logp_all.gather(&e, 1)?.squeeze(1)?.neg()?.mean_all()
+        };
+        let (policy_loss, value_loss, bc_loss) = if bc {
             let vl = (vl_plain.mean_all()? * 0.5)?;
-            (Tensor::zeros((), DType::F32, dev)?, vl, ce)
+            (Tensor::zeros((), DType::F32, dev)?, vl, imitation_ce()?)
         } else {
             let mean = adv.iter().sum::<f32>() / m as f32;
             let std = (adv.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / m as f32).sqrt();
@@ -738,9 +741,7 @@ impl Trainer {
             let vl_clip = (v_clipped - &ret_t)?.sqr()?;
             let vl = (vl_plain.maximum(&vl_clip)?.mean_all()? * 0.5)?;
             let bc = if c.ppo_bc_coef > 0.0 {
-                let e = Tensor::from_slice(expert, (m, 1), dev)?;
-                let ce = logp_all.gather(&e, 1)?.squeeze(1)?.neg()?.mean_all()?;
-                (ce * c.ppo_bc_coef as f64)?
+                (imitation_ce()? * c.ppo_bc_coef as f64)?
             } else {
                 Tensor::zeros((), DType::F32, dev)?
             };
