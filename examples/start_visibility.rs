@@ -7,6 +7,9 @@
 //! ratio (1 = the goal is straight ahead once the robot faces it). A policy that "turns
 //! until it sees the goal, then drives" can only work where some heading matches.
 //!
+//! It also runs the goal template search ([`runtime::template`]) at each heading: of the
+//! starts where the goal is in view, how often does the best-scoring heading see it?
+//!
 //! `cargo run --release --example start_visibility [--colour-histogram] [--keypoints N]
 //! [--extractor FILE] [--obs-zoom Z]...` (~1 min; the render size is the extractor's input
 //! size).
@@ -16,38 +19,10 @@ use runtime::features::{cosine_distance, match_features, DescriptorCode, Feature
 use runtime::msg::Frame;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
+use runtime::template::{GoalTemplate, SCALES, TINY_H, TINY_W};
 use sim_backend::motion::{wrap_angle, Pose};
-use sim_backend::render::{Pinhole, Renderer};
+use sim_backend::render::Renderer;
 use sim_backend::{EpisodeSet, Scene, SimBackend, SimConfig};
-
-/// Share of the goal view's pixels (a 4-px grid) that are visible, unoccluded, from `pose`.
-fn covisible(
-    cam: &Pinhole,
-    w: usize,
-    h: usize,
-    goal: Pose,
-    gd: &[f32],
-    pose: Pose,
-    d: &[f32],
-) -> f64 {
-    let (mut seen, mut all) = (0usize, 0usize);
-    for r in (2..h - 2).step_by(4) {
-        for c in (2..w - 2).step_by(4) {
-            all += 1;
-            let p = cam.back_project(goal, c as f64 + 0.5, r as f64 + 0.5, gd[r * w + c] as f64);
-            let Some((u, v, z)) = cam.project(pose, p) else {
-                continue;
-            };
-            if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
-                continue;
-            }
-            if (d[v as usize * w + u as usize] as f64) >= z * 0.95 {
-                seen += 1;
-            }
-        }
-    }
-    seen as f64 / all.max(1) as f64
-}
 
 fn main() -> anyhow::Result<()> {
     let root = kprl::xfeat_files::repo_root();
@@ -103,6 +78,11 @@ fn main() -> anyhow::Result<()> {
     let (wu, hu) = (w as usize, h as usize);
     let (mut goal_depth, mut depth) = (vec![0f32; wu * hu], vec![0f32; wu * hu]);
     let mut covis = Vec::new();
+    let mut template = GoalTemplate::new(w, h);
+    // Per view: (template score, covisibility, global similarity); per episode: best-template heading's covisibility.
+    let mut views: Vec<(f32, f64, f32)> = Vec::new();
+    let mut tmpl_hit = Vec::new();
+    let mut tmpl_err = Vec::new();
     for ep in &set.episodes {
         let scene = match &scene_cache {
             Some((s, sc)) if *s == ep.scene_seed => sc.clone(),
@@ -117,14 +97,21 @@ fn main() -> anyhow::Result<()> {
         renderer.render_with_depth(&scene, ep.goal, &mut frame, &mut goal_depth);
         let mut best_covis = 0.0f64;
         ex.extract(&frame, &mut goal)?;
+        template.set_goal(&frame);
+        let (mut bt, mut bt_cov, mut bt_yaw) = (f32::NEG_INFINITY, 0.0f64, 0.0f64);
+        let mut g_cov = 0.0f64;
         let bearing = (ep.goal.y - ep.start.y).atan2(ep.goal.x - ep.start.x);
         let (mut bn, mut bsim, mut byaw) = (0usize, f32::NEG_INFINITY, 0.0f64);
         for k in 0..36 {
             let yaw = (k as f64 * 10.0).to_radians();
             let pose = Pose::new(ep.start.x, ep.start.y, yaw);
             renderer.render_with_depth(&scene, pose, &mut frame, &mut depth);
-            best_covis =
-                best_covis.max(covisible(&cam, wu, hu, ep.goal, &goal_depth, pose, &depth));
+            let cv = cam.covisible(wu, hu, ep.goal, &goal_depth, pose, &depth);
+            best_covis = best_covis.max(cv);
+            let ts = template.search(&frame).score;
+            if ts > bt {
+                (bt, bt_cov, bt_yaw) = (ts, cv, yaw);
+            }
             ex.extract(&frame, &mut obs)?;
             match_features(&obs, &goal, &code, 0.8, &mut m);
             bn = bn.max(m.n_match());
@@ -136,11 +123,14 @@ fn main() -> anyhow::Result<()> {
                 bn = bn.max(m.n_match());
             }
             let s = 1.0 - cosine_distance(&obs.global, &goal.global);
+            views.push((ts, cv, s));
             if s > bsim {
-                (bsim, byaw) = (s, yaw);
+                (bsim, byaw, g_cov) = (s, yaw, cv);
             }
         }
         best_n.push(bn);
+        tmpl_hit.push((best_covis, bt_cov, g_cov));
+        tmpl_err.push(wrap_angle(bt_yaw - bearing).abs().to_degrees());
         covis.push(best_covis);
         glob_err.push(wrap_angle(byaw - bearing).abs().to_degrees());
         let euclid = (ep.goal.x - ep.start.x).hypot(ep.goal.y - ep.start.y);
@@ -167,6 +157,52 @@ fn main() -> anyhow::Result<()> {
     println!(
         "most similar global heading within 30 deg of the goal's direction: {:.3} (chance 0.167)",
         frac(&|i| glob_err[i] <= 30.0)
+    );
+    let vis: Vec<_> = tmpl_hit.iter().filter(|t| t.0 >= 0.3).collect();
+    println!(
+        "template search (runtime::template, {TINY_W}x{TINY_H}, scales {SCALES:?}): of {} starts with the goal in view (>= 30 %), best-template heading sees >= 10 % of it: {:.3}, >= 30 %: {:.3}; its heading within 30 deg of the goal's direction (all starts): {:.3}",
+        vis.len(),
+        vis.iter().filter(|t| t.1 >= 0.1).count() as f64 / vis.len().max(1) as f64,
+        vis.iter().filter(|t| t.1 >= 0.3).count() as f64 / vis.len().max(1) as f64,
+        tmpl_err.iter().filter(|&&e| e <= 30.0).count() as f64 / n
+    );
+    let auc = |key: &dyn Fn(&(f32, f64, f32)) -> f32| {
+        let pos: Vec<f32> = views.iter().filter(|v| v.1 >= 0.3).map(key).collect();
+        let neg: Vec<f32> = views.iter().filter(|v| v.1 < 0.05).map(key).collect();
+        let mut wins = 0.0f64;
+        for p in &pos {
+            for q in &neg {
+                wins += if p > q {
+                    1.0
+                } else if p == q {
+                    0.5
+                } else {
+                    0.0
+                };
+            }
+        }
+        wins / (pos.len() * neg.len()).max(1) as f64
+    };
+    println!(
+        "per view, AUC goal in view (>= 30 %) vs not (< 5 %): template {:.3}, global similarity {:.3}",
+        auc(&|v| v.0),
+        auc(&|v| v.2)
+    );
+    let inview: Vec<_> = views
+        .chunks(36)
+        .zip(&tmpl_hit)
+        .filter(|(_, t)| t.0 >= 0.3)
+        .collect();
+    let chance = inview
+        .iter()
+        .map(|(c, _)| c.iter().filter(|v| v.1 >= 0.3).count())
+        .sum::<usize>() as f64
+        / (36 * inview.len().max(1)) as f64;
+    println!("chance (a random heading of those starts sees >= 30 %): {chance:.3}");
+    println!(
+        "same for the best global-similarity heading: sees >= 10 %: {:.3}, >= 30 %: {:.3}",
+        vis.iter().filter(|t| t.2 >= 0.1).count() as f64 / vis.len().max(1) as f64,
+        vis.iter().filter(|t| t.2 >= 0.3).count() as f64 / vis.len().max(1) as f64,
     );
     println!(
         "geodesic / straight-line <= 1.05 (straight path once facing it): {:.3}; <= 1.2: {:.3}",

@@ -10,6 +10,7 @@ use runtime::features::{MatchSet, MATCH_FEATURE_DIM, MAX_KEYPOINTS};
 use runtime::onnx_policy::{OnnxPolicy, PolicyLoadError};
 use runtime::policy::{Policy, PolicyInput, PolicyOutput};
 use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
+use runtime::template::{TemplateMatch, TEMPLATE_ROW};
 use sim_backend::rng::Rng;
 use sim_backend::train::{Net, SeqInput};
 use std::path::PathBuf;
@@ -26,7 +27,8 @@ struct Step {
     keep: f32,
 }
 
-fn random_steps(seed: u64) -> Vec<Step> {
+/// Random steps; with `template`, each `globals` row ends in a random template row.
+fn random_steps(seed: u64, template: bool) -> Vec<Step> {
     let mut rng = Rng::new(seed);
     (0..STEPS)
         .map(|t| {
@@ -43,6 +45,9 @@ fn random_steps(seed: u64) -> Vec<Step> {
             for half in globals.chunks_mut(G) {
                 let n = half.iter().map(|v| v * v).sum::<f32>().sqrt();
                 half.iter_mut().for_each(|v| *v /= n);
+            }
+            if template {
+                globals.extend((0..TEMPLATE_ROW).map(|_| rng.range_f32(-1.0, 1.0)));
             }
             Step {
                 rows,
@@ -79,9 +84,9 @@ fn trainer_steps(net: &Net, steps: &[Step]) -> Vec<([f32; 3], f32)> {
     steps
         .iter()
         .map(|s| {
-            let x =
-                SeqInput::from_host(1, 1, 2 * G, &s.rows, &s.mask, &s.globals, &[s.w], &[s.keep])
-                    .unwrap();
+            let g2 = s.globals.len();
+            let x = SeqInput::from_host(1, 1, g2, &s.rows, &s.mask, &s.globals, &[s.w], &[s.keep])
+                .unwrap();
             let o = net.forward(&x, &h).unwrap();
             h = o.state;
             let l: Vec<f32> = o.logits.flatten_all().unwrap().to_vec1().unwrap();
@@ -97,7 +102,7 @@ fn trainer_sequence(net: &Net, steps: &[Step]) -> Vec<([f32; 3], f32)> {
     let x = SeqInput::from_host(
         steps.len(),
         1,
-        2 * G,
+        steps[0].globals.len(),
         &cat(&|s| s.rows.clone()),
         &cat(&|s| s.mask.clone()),
         &cat(&|s| s.globals.clone()),
@@ -130,8 +135,16 @@ fn runtime_steps(policy: &mut OnnxPolicy, steps: &[Step]) -> Vec<([f32; 3], f32)
             let input = PolicyInput {
                 matches: &ms,
                 g_obs: &s.globals[..G],
-                g_goal: &s.globals[G..],
+                g_goal: &s.globals[G..2 * G],
                 w_global: s.w,
+                template: match s.globals.get(2 * G..) {
+                    Some(&[score, scale, offset]) => TemplateMatch {
+                        score,
+                        scale,
+                        offset,
+                    },
+                    _ => TemplateMatch::default(),
+                },
             };
             let mut out = PolicyOutput::default();
             policy.step(&input, &mut out).unwrap();
@@ -160,12 +173,15 @@ fn spread(a: &[([f32; 3], f32)]) -> f32 {
 
 #[test]
 fn onnx_policy_matches_the_trainer_forward() {
-    for (fusion, input) in [
-        (Fusion::Paper, GlobalInput::Concat),
-        (Fusion::GlobalOnly, GlobalInput::Concat),
-        (Fusion::Paper, GlobalInput::Similarity),
+    for (fusion, input, template) in [
+        (Fusion::Paper, GlobalInput::Concat, false),
+        (Fusion::GlobalOnly, GlobalInput::Concat, false),
+        (Fusion::Paper, GlobalInput::Similarity, false),
+        (Fusion::Paper, GlobalInput::Concat, true),
     ] {
-        let arch = PolicyArch::new(G, fusion).with_global_input(input);
+        let arch = PolicyArch::new(G, fusion)
+            .with_global_input(input)
+            .with_template_input(template);
         let mut net = Net::new(arch, 7).unwrap();
         // Larger weights than the init so the outputs vary visibly.
         for (_, v) in net.vars() {
@@ -173,12 +189,15 @@ fn onnx_policy_matches_the_trainer_forward() {
             v.set(&t).unwrap();
         }
         let _ = &mut net;
-        let (f32_file, int8_file) =
-            export(&net, &format!("{}-{}", fusion.as_str(), input.as_str()));
-        let steps = random_steps(3);
+        let (f32_file, int8_file) = export(
+            &net,
+            &format!("{}-{}-{template}", fusion.as_str(), input.as_str()),
+        );
+        let steps = random_steps(3, template);
         let a = trainer_steps(&net, &steps);
         let s = trainer_sequence(&net, &steps);
         let mut p = OnnxPolicy::load(&f32_file, G).unwrap();
+        assert_eq!(p.template_input(), template);
         let b = runtime_steps(&mut p, &steps);
         let d_seq = max_diff(&a, &s);
         let d_rt = max_diff(&a, &b);
@@ -199,6 +218,15 @@ fn onnx_policy_matches_the_trainer_forward() {
             d_rt < 1e-4,
             "tract's ONNX policy differs from the trainer: {d_rt}"
         );
+        if template {
+            // The template row is used: zeroing it changes what tract computes.
+            let mut blank = random_steps(3, true);
+            blank
+                .iter_mut()
+                .for_each(|s| s.globals[2 * G..].iter_mut().for_each(|v| *v = 0.0));
+            let z = runtime_steps(&mut p, &blank);
+            assert!(max_diff(&b, &z) > 1e-3, "the template input has no effect");
+        }
 
         // int8 weights: close, and the same greedy action on almost every step.
         let mut q = OnnxPolicy::load(&int8_file, G).unwrap();
@@ -231,7 +259,7 @@ fn perturbed_weights_are_detected() {
     // Negative control for the parity check: one changed GRU bias must show up.
     let net = Net::new(PolicyArch::new(G, Fusion::Paper), 9).unwrap();
     let (f, _) = export(&net, "control");
-    let steps = random_steps(4);
+    let steps = random_steps(4, false);
     let a = trainer_steps(&net, &steps);
     for (name, v) in net.vars() {
         if name == runtime::policy_arch::names::CORE_GRU_B_HH {

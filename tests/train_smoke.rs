@@ -35,6 +35,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
             max_steps: 200,
             match_ratio: 0.8,
             privileged_goal: false,
+            template_input: false,
         },
         seed: 3,
         frames,
@@ -189,6 +190,41 @@ fn imitation_without_value_loss_leaves_the_critic_alone() {
         before, after,
         "the critic did not move with the default value loss"
     );
+}
+
+/// `--template-input`: the environment appends the goal template row, the network trains on
+/// it, and the export takes it as the `template` input the runtime feeds. A network and an
+/// environment that disagree are refused.
+#[test]
+fn template_input_trains_and_exports() {
+    let mut cfg = config(512, 256);
+    cfg.arch = cfg.arch.with_template_input(true);
+    let mismatched = Trainer::new(cfg.clone(), scenes(), factory(), None);
+    let err = mismatched
+        .err()
+        .expect("a mismatched config must be refused");
+    assert!(err.contains("template_input"), "{err}");
+    cfg.env.template_input = true;
+    let mut t = Trainer::new(cfg.clone(), scenes(), factory(), None).unwrap();
+    while !t.done() {
+        let s = t.update().unwrap();
+        assert!(s.value_loss.is_finite() && s.grad_norm > 0.0, "{s:?}");
+    }
+    let d = dir("template");
+    t.save_checkpoint(&d).unwrap();
+    let (f, q) = (d.join("p.onnx"), d.join("p_int8.onnx"));
+    models::policy::export_policy_files(
+        &cfg.arch,
+        &d.join("policy.safetensors"),
+        &f,
+        &q,
+        "smoke-template",
+        "train_smoke",
+        &Default::default(),
+    )
+    .unwrap();
+    let p = OnnxPolicy::load(&f, cfg.arch.global_dim).unwrap();
+    assert!(p.template_input());
 }
 
 /// `ppo_bc_coef > 0` keeps the imitation loss in PPO updates (reported as bc_loss, a

@@ -288,6 +288,16 @@ pub fn policy_model(
             )
         }
     };
+    let gg = if arch.template_input {
+        wr.g.node(
+            "Concat",
+            &[&gg, IN_TEMPLATE],
+            vec![attr_int("axis", 1)],
+            None,
+        )
+    } else {
+        gg
+    };
     let xg = wr.linear(&gg, names::GLOBAL_FC_W, names::GLOBAL_FC_B);
     let xg = wr.relu(&xg);
 
@@ -326,7 +336,7 @@ pub fn policy_model(
     );
 
     let s = arch.state_dim();
-    let inputs = vec![
+    let mut inputs = vec![
         onnx::value_info(IN_MATCHES, &[1, kp, d]),
         onnx::value_info(IN_MASK, &[1, kp]),
         onnx::value_info(IN_G_OBS, &[1, g]),
@@ -334,6 +344,9 @@ pub fn policy_model(
         onnx::value_info(IN_W_GLOBAL, &[1, 1]),
         onnx::value_info(IN_STATE, &[1, s]),
     ];
+    if arch.template_input {
+        inputs.push(onnx::value_info(IN_TEMPLATE, &[1, arch.template_len()]));
+    }
     let outputs = vec![
         onnx::value_info(OUT_LOGITS, &[1, 3]),
         onnx::value_info(OUT_VALUE, &[1, 1]),
@@ -356,11 +369,16 @@ pub fn policy_model(
 }
 
 /// `kprl.variant` metadata: the fusion variant, `+similarity` when the global branch is fed
-/// the per-cluster comparison.
+/// the per-cluster comparison, `+template` when it also sees the template search.
 fn variant_name(arch: &PolicyArch) -> String {
-    match arch.global_input {
+    let base = match arch.global_input {
         GlobalInput::Concat => arch.fusion.as_str().to_string(),
         GlobalInput::Similarity => format!("{}+similarity", arch.fusion.as_str()),
+    };
+    if arch.template_input {
+        base + "+template"
+    } else {
+        base
     }
 }
 

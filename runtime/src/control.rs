@@ -22,6 +22,7 @@ use crate::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
 use crate::perception::{Extractor, PerceptionError};
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use crate::stats::{LoopStats, Stage};
+use crate::template::{GoalTemplate, TemplateMatch};
 use core::time::Duration;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -125,6 +126,8 @@ pub struct StepRecord {
     /// Cosine distance between the observation's and the goal's global descriptors.
     pub cos_dist: f32,
     pub w_global: f32,
+    /// The goal template search on this frame ([`crate::template`]).
+    pub template: TemplateMatch,
     pub output: PolicyOutput,
     /// The action the loop chose from `output` (greedy or sampled, per
     /// `control.action_selection`); `None` only in records not made by the loop.
@@ -316,6 +319,7 @@ pub struct ControlLoop<C, D, K, E, P> {
     obs: Box<Features>,
     goal: Box<Features>,
     matches: Box<MatchSet>,
+    template: GoalTemplate,
     last: StepRecord,
     /// Episodes begun so far (derives each episode's sampling stream).
     episodes_begun: u64,
@@ -363,6 +367,7 @@ where
             obs: Features::boxed(w, h, d),
             goal: Features::boxed(w, h, d),
             matches: Box::default(),
+            template: GoalTemplate::new(w, h),
             last: StepRecord::default(),
             episodes_begun: 0,
             sampler: 0,
@@ -423,6 +428,7 @@ where
         self.extractor
             .extract(goal_image, &mut self.goal)
             .map_err(LoopError::Perception)?;
+        self.template.set_goal(goal_image);
         self.policy.reset();
         self.sampler = splitmix64(self.cfg.action_seed ^ splitmix64(self.episodes_begun));
         self.episodes_begun += 1;
@@ -526,6 +532,7 @@ where
         let n_match = self.matches.n_match();
         let cos_dist = cosine_distance(&self.obs.global, &self.goal.global);
         let w_global = fusion_weight_from_cos_dist(cos_dist, n_match, MAX_KEYPOINTS);
+        let template = self.template.search(&self.frame);
         let t3 = self.clock.now();
         let mut output = PolicyOutput::default();
         let input = PolicyInput {
@@ -533,6 +540,7 @@ where
             g_obs: &self.obs.global,
             g_goal: &self.goal.global,
             w_global,
+            template,
         };
         self.policy
             .step(&input, &mut output)
@@ -567,6 +575,7 @@ where
             n_match,
             cos_dist,
             w_global,
+            template,
             output,
             chosen: Some(action),
             action: None,

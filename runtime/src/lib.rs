@@ -6,6 +6,7 @@
 //! - [`features`]: fixed-capacity keypoint features, mutual-nearest-neighbour matching, the
 //!   paper's 8-d per-match vectors, fusion weight and self-supervised reward.
 //! - [`perception`] / [`policy`]: the extractor and policy interfaces the loop calls.
+//! - [`template`]: where, and how small, the goal image appears in the current view.
 //! - [`control`]: the fixed-latency control loop.
 //! - [`config`]: the robot TOML configuration, validated.
 //! - [`stats`]: per-stage latency histograms and the run summary.
@@ -26,6 +27,7 @@ pub mod policy;
 pub mod policy_arch;
 pub mod simd;
 pub mod stats;
+pub mod template;
 
 pub use hal::{Camera, Clock, DriveBase, HalError};
 pub use msg::{Action, Frame, Instant};

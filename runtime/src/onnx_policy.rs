@@ -25,7 +25,9 @@ use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 /// Inputs (all f32): `matches` `[1, 48, 8]` (the paper's per-match rows, zero where there is
 /// no match), `mask` `[1, 48]` (1 for a match), `g_obs` / `g_goal` `[1, G]` (global
 /// descriptors of observation and goal), `w_global` `[1, 1]` (the paper's fusion weight,
-/// computed by the runtime), `h_in` `[1, S]` (recurrent state, zeros at episode start).
+/// computed by the runtime), `h_in` `[1, S]` (recurrent state, zeros at episode start),
+/// and optionally, last, `template` `[1, 3]` (the goal template search,
+/// [`crate::template::TemplateMatch::row`]) for a policy trained with it.
 /// Outputs (f32): `logits` `[1, 3]` (forward, left, right), `value` `[1, 1]`, `h_out`
 /// `[1, S]`.
 /// Metadata: [`META_CONTRACT`] = [`CONTRACT_VERSION`], [`META_NAME`], [`META_GLOBAL_DIM`],
@@ -50,6 +52,8 @@ pub mod contract {
         IN_W_GLOBAL,
         IN_STATE,
     ];
+    /// Optional seventh input: the goal template search's row.
+    pub const IN_TEMPLATE: &str = "template";
     pub const OUTPUTS: [&str; 3] = [OUT_LOGITS, OUT_VALUE, OUT_STATE];
 
     pub const META_CONTRACT: &str = "kprl.contract";
@@ -162,7 +166,10 @@ pub struct OnnxPolicy {
     plan: TypedSimpleState,
     outputs: [usize; 3],
     /// Input tensors, allocated at load and overwritten in place every step.
-    inputs: [Tensor; 6],
+    /// (6, or 7 with the template input).
+    inputs: Vec<Tensor>,
+    /// The file has the optional `template` input.
+    template_input: bool,
     state: Vec<f32>,
 }
 
@@ -291,15 +298,22 @@ impl OnnxPolicy {
                 });
             }
         }
-        if inputs.len() != contract::INPUTS.len() {
+        let n_fixed = contract::INPUTS.len();
+        let input_name = |i: usize| inputs.get(i).map(|o| model.node(o.node).name.clone());
+        let template_input = input_name(n_fixed).as_deref() == Some(contract::IN_TEMPLATE);
+        if inputs.len() != n_fixed + template_input as usize {
             return Err(PolicyLoadError::Input {
                 path: p,
-                index: contract::INPUTS.len(),
-                name: "no further input",
-                found: format!("{} inputs", inputs.len()),
+                index: n_fixed,
+                name: "no further input (or \"template\")",
+                found: format!(
+                    "{} inputs, input {n_fixed} {:?}",
+                    inputs.len(),
+                    input_name(n_fixed).unwrap_or_default()
+                ),
             });
         }
-        let shapes: [Vec<usize>; 6] = [
+        let mut shapes: Vec<Vec<usize>> = vec![
             vec![1, MAX_KEYPOINTS, MATCH_FEATURE_DIM],
             vec![1, MAX_KEYPOINTS],
             vec![1, g],
@@ -307,6 +321,9 @@ impl OnnxPolicy {
             vec![1, 1],
             vec![1, s],
         ];
+        if template_input {
+            shapes.push(vec![1, crate::template::TEMPLATE_ROW]);
+        }
         let mut model = model;
         for (i, shape) in shapes.iter().enumerate() {
             // The declared shape must agree with the contract (or be left symbolic).
@@ -319,7 +336,10 @@ impl OnnxPolicy {
                 if dims != *shape {
                     return Err(PolicyLoadError::Shape {
                         path: p,
-                        name: contract::INPUTS[i],
+                        name: contract::INPUTS
+                            .get(i)
+                            .copied()
+                            .unwrap_or(contract::IN_TEMPLATE),
                         expected: format!("{shape:?}"),
                         got: format!("{dims:?}"),
                     });
@@ -359,7 +379,10 @@ impl OnnxPolicy {
         }
         let plan = model.into_runnable().map_err(tract_err)?;
         let plan = SimpleState::new(&plan).map_err(tract_err)?;
-        let inputs = shapes.map(|sh| Tensor::zero::<f32>(&sh).expect("f32 zeros"));
+        let inputs = shapes
+            .iter()
+            .map(|sh| Tensor::zero::<f32>(sh).expect("f32 zeros"))
+            .collect();
         Ok(OnnxPolicy {
             name: meta(contract::META_NAME).unwrap_or_else(|| "onnx-policy".into()),
             global_dim: g,
@@ -369,6 +392,7 @@ impl OnnxPolicy {
             plan,
             outputs,
             inputs,
+            template_input,
             state: vec![0.0; s],
         })
     }
@@ -385,6 +409,11 @@ impl OnnxPolicy {
 
     pub fn state_dim(&self) -> usize {
         self.state_dim
+    }
+
+    /// The file takes the goal template search as its seventh input.
+    pub fn template_input(&self) -> bool {
+        self.template_input
     }
 
     /// The recurrent state after the last step.
@@ -432,6 +461,9 @@ impl Policy for OnnxPolicy {
         fill(&mut self.inputs[3], input.g_goal)?;
         fill(&mut self.inputs[4], &[input.w_global])?;
         fill(&mut self.inputs[5], &self.state)?;
+        if self.template_input {
+            fill(&mut self.inputs[6], &input.template.row())?;
+        }
         let feed: TVec<TValue> = self
             .inputs
             .iter()

@@ -276,8 +276,14 @@ impl Policy for ServoPolicy {
 /// back to the most similar heading, drives [`ScanServoPolicy::ADVANCE`] steps forward, and
 /// scans again. Slow by design (~50 steps per metre); under the oracle arrival check a scan
 /// passes through every heading, so its success rate says how often it gets within 1 m.
+///
+/// With [`ScanSignal::Template`] (`builtin:scan-template`) the heading score is the goal
+/// template search's ([`crate::template`]) instead, and while advancing it turns towards the
+/// best window when that lies more than [`ScanServoPolicy::STEER_OFFSET`] half-widths off
+/// centre.
 #[derive(Default)]
 pub struct ScanServoPolicy {
+    signal: ScanSignal,
     servo: ServoPolicy,
     /// Steps into the current scan (0 = not scanning).
     scan_step: u32,
@@ -286,10 +292,34 @@ pub struct ScanServoPolicy {
     /// Left turns still to make to face the best heading, then forward steps to make.
     turns_left: u32,
     forward_left: u32,
+    /// Re-aiming turns still allowed in this advance (template signal only).
+    steers_left: u32,
+}
+
+/// What a scan compares at each heading.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ScanSignal {
+    /// `1 - cos_dist(g_obs, g_goal)`.
+    #[default]
+    Global,
+    /// The goal template's best normalised cross-correlation.
+    Template,
 }
 
 impl ScanServoPolicy {
     pub const NAME: &'static str = "placeholder-scan-servo";
+    pub const TEMPLATE_NAME: &'static str = "placeholder-scan-template";
+    /// Template offset (half-widths, ~11 degrees) beyond which an advance turns first.
+    pub const STEER_OFFSET: f32 = 0.2;
+    /// Re-aiming turns allowed per advance (a wrong window must not stall the advance).
+    pub const MAX_STEERS: u32 = 3;
+
+    pub fn new(signal: ScanSignal) -> Self {
+        ScanServoPolicy {
+            signal,
+            ..ScanServoPolicy::default()
+        }
+    }
     /// Left turns in one scan (~360 degrees).
     pub const SCAN_TURNS: u32 = 31;
     /// Forward steps (0.25 m each) between scans.
@@ -298,10 +328,13 @@ impl ScanServoPolicy {
 
 impl Policy for ScanServoPolicy {
     fn name(&self) -> &str {
-        Self::NAME
+        match self.signal {
+            ScanSignal::Global => Self::NAME,
+            ScanSignal::Template => Self::TEMPLATE_NAME,
+        }
     }
     fn reset(&mut self) {
-        *self = ScanServoPolicy::default();
+        *self = ScanServoPolicy::new(self.signal);
     }
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
         if input.matches.n_match() >= 3 {
@@ -310,7 +343,12 @@ impl Policy for ScanServoPolicy {
         }
         if self.turns_left == 0 && self.forward_left == 0 {
             // Scanning: note this heading's similarity, then turn on or end the scan.
-            let similarity = 1.0 - crate::features::cosine_distance(input.g_obs, input.g_goal);
+            let similarity = match self.signal {
+                ScanSignal::Global => {
+                    1.0 - crate::features::cosine_distance(input.g_obs, input.g_goal)
+                }
+                ScanSignal::Template => input.template.score,
+            };
             if self.scan_step == 0 || similarity > self.best_similarity {
                 (self.best_step, self.best_similarity) = (self.scan_step, similarity);
             }
@@ -323,10 +361,23 @@ impl Policy for ScanServoPolicy {
             self.scan_step = 0;
             self.turns_left = self.best_step;
             self.forward_left = Self::ADVANCE;
+            self.steers_left = Self::MAX_STEERS;
         }
+        let steer = input.template.offset;
         let action = if self.turns_left > 0 {
             self.turns_left -= 1;
             Action::TurnLeft
+        } else if self.signal == ScanSignal::Template
+            && self.steers_left > 0
+            && steer.abs() > Self::STEER_OFFSET
+        {
+            // Re-aim at the goal's window; the forward steps stay owed.
+            self.steers_left -= 1;
+            if steer > 0.0 {
+                Action::TurnRight
+            } else {
+                Action::TurnLeft
+            }
         } else {
             self.forward_left -= 1;
             Action::Forward
@@ -348,6 +399,53 @@ mod tests {
     use super::*;
     use crate::features::{match_features, DescriptorCode, MatchSet};
 
+    /// The template signal: the scan picks the best template score (not the global
+    /// similarity), and an advance re-aims at an off-centre window at most
+    /// `MAX_STEERS` times before driving on.
+    #[test]
+    fn scan_template_follows_the_template_and_steers_a_bounded_number_of_times() {
+        use crate::policy::{Policy, PolicyInput, PolicyOutput};
+        use crate::template::TemplateMatch;
+        let mut p = ScanServoPolicy::new(ScanSignal::Template);
+        assert_eq!(p.name(), ScanServoPolicy::TEMPLATE_NAME);
+        let m = MatchSet::default();
+        let mut out = PolicyOutput::default();
+        let mut act = |p: &mut ScanServoPolicy, g_obs: [f32; 2], score: f32, offset: f32| {
+            let input = PolicyInput {
+                matches: &m,
+                g_obs: &g_obs,
+                g_goal: &[1.0, 0.0],
+                w_global: 1.0,
+                template: TemplateMatch {
+                    score,
+                    scale: 0.5,
+                    offset,
+                },
+            };
+            p.step(&input, &mut out).unwrap();
+            out.greedy_action()
+        };
+        let turns = ScanServoPolicy::SCAN_TURNS;
+        for step in 0..=turns {
+            // Global similarity peaks at step 3, the template at step 9: the template wins.
+            let g = if step == 3 { [1.0, 0.0] } else { [0.0, 1.0] };
+            let score = if step == 9 { 0.8 } else { 0.1 };
+            let a = act(&mut p, g, score, 0.0);
+            assert_eq!(a, Action::TurnLeft, "step {step}");
+        }
+        // The scan's last step already turned once; 8 more reach heading 9.
+        for _ in 0..8 {
+            assert_eq!(act(&mut p, [0.0, 1.0], 0.5, 0.0), Action::TurnLeft);
+        }
+        // Advancing: the window is far right, so turn right, but only MAX_STEERS times.
+        for _ in 0..ScanServoPolicy::MAX_STEERS {
+            assert_eq!(act(&mut p, [0.0, 1.0], 0.5, 0.6), Action::TurnRight);
+        }
+        for _ in 0..ScanServoPolicy::ADVANCE {
+            assert_eq!(act(&mut p, [0.0, 1.0], 0.5, 0.6), Action::Forward);
+        }
+    }
+
     /// Without matches: 31 left turns noting the similarity, back to the most similar
     /// heading, 4 steps forward, then the next scan.
     #[test]
@@ -366,6 +464,7 @@ mod tests {
                 g_obs: &obs,
                 g_goal: &goal,
                 w_global: 1.0,
+                template: Default::default(),
             };
             p.step(&input, &mut out).unwrap();
             actions.push(out.greedy_action());
@@ -384,6 +483,7 @@ mod tests {
             g_obs: &[0.0, 1.0],
             g_goal: &goal,
             w_global: 1.0,
+            template: Default::default(),
         };
         p.step(&input, &mut out).unwrap();
         assert_eq!(out.greedy_action(), Action::TurnLeft);

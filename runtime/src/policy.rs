@@ -6,6 +6,7 @@
 use crate::config::ActionSelection;
 use crate::features::MatchSet;
 use crate::msg::Action;
+use crate::template::TemplateMatch;
 
 /// What the policy sees at one step (borrowed from the loop's preallocated buffers).
 #[derive(Clone, Copy, Debug)]
@@ -15,6 +16,8 @@ pub struct PolicyInput<'a> {
     pub g_goal: &'a [f32],
     /// The paper's fusion weight for the global branch.
     pub w_global: f32,
+    /// Where the goal image's coarse colour layout best appears in this view.
+    pub template: TemplateMatch,
 }
 
 /// What the policy decided.

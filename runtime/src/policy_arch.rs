@@ -105,6 +105,10 @@ pub struct PolicyArch {
     /// VLAD clusters K of the global descriptor (blocks for [`GlobalInput::Similarity`]).
     #[serde(default = "default_global_clusters")]
     pub global_clusters: usize,
+    /// The global FC also sees the goal template search's row ([`crate::template`]),
+    /// fed as the file's optional `template` input. Absent in older files: no.
+    #[serde(default)]
+    pub template_input: bool,
 }
 
 impl PolicyArch {
@@ -116,6 +120,28 @@ impl PolicyArch {
             fusion,
             global_input: GlobalInput::Concat,
             global_clusters: default_global_clusters(),
+            template_input: false,
+        }
+    }
+
+    /// The same network with (or without) the template row in the global branch.
+    pub fn with_template_input(mut self, on: bool) -> Self {
+        self.template_input = on;
+        self
+    }
+
+    /// Host row width of the trainer's `globals`: `[g_obs, g_goal]`, then the template row
+    /// when [`Self::template_input`].
+    pub fn globals_row_len(&self) -> usize {
+        2 * self.global_dim + self.template_len()
+    }
+
+    /// Template entries in the global FC's input (0 or 3).
+    pub fn template_len(&self) -> usize {
+        if self.template_input {
+            crate::template::TEMPLATE_ROW
+        } else {
+            0
         }
     }
 
@@ -141,10 +167,11 @@ impl PolicyArch {
 
     /// Width of the global FC's input.
     pub fn global_in_dim(&self) -> usize {
-        match self.global_input {
+        let g = match self.global_input {
             GlobalInput::Concat => 2 * self.global_dim,
             GlobalInput::Similarity => self.global_dim + 3 * self.global_clusters,
-        }
+        };
+        g + self.template_len()
     }
 
     pub fn state_dim(&self) -> usize {

@@ -58,6 +58,40 @@ impl Pinhole {
         let v = self.cy + self.f * (CAMERA_HEIGHT as f64 - p[2]) / z;
         Some((u, v, z))
     }
+
+    /// Share of the view from `goal` (z-depth `goal_depth`, `w` x `h`) that is visible,
+    /// unoccluded, from `pose` (z-depth `depth`), sampled on a 4-pixel grid: "is the goal
+    /// in sight?" as ground truth for recognition checks.
+    #[allow(clippy::too_many_arguments)]
+    pub fn covisible(
+        &self,
+        w: usize,
+        h: usize,
+        goal: Pose,
+        goal_depth: &[f32],
+        pose: Pose,
+        depth: &[f32],
+    ) -> f64 {
+        let (mut seen, mut all) = (0usize, 0usize);
+        for r in (2..h.saturating_sub(2)).step_by(4) {
+            for c in (2..w.saturating_sub(2)).step_by(4) {
+                all += 1;
+                let z_goal = goal_depth[r * w + c] as f64;
+                let p = self.back_project(goal, c as f64 + 0.5, r as f64 + 0.5, z_goal);
+                let Some((u, v, z)) = self.project(pose, p) else {
+                    continue;
+                };
+                if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
+                    continue;
+                }
+                // 5 % depth slack: the surface, not something in front of it.
+                if (depth[v as usize * w + u as usize] as f64) >= z * 0.95 {
+                    seen += 1;
+                }
+            }
+        }
+        seen as f64 / all.max(1) as f64
+    }
 }
 
 /// Horizontal field of view in degrees.

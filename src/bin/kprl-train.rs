@@ -108,6 +108,11 @@ struct TrainArgs {
     /// --vlad-k`), the blocks of `--global-input similarity`.
     #[arg(long, default_value_t = 32)]
     global_clusters: usize,
+    /// The global branch also sees the goal template search (`runtime::template`: where,
+    /// and how small, the goal image's coarse colour layout appears in the view); the
+    /// exported file takes it as its `template` input.
+    #[arg(long)]
+    template_input: bool,
     /// Environment frames to train for.
     #[arg(long, default_value_t = 1_000_000)]
     frames: u64,
@@ -294,7 +299,8 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
         .with_global_input(match a.global_input {
             GlobalInputArg::Concat => GlobalInput::Concat,
             GlobalInputArg::Similarity => GlobalInput::Similarity,
-        }),
+        })
+        .with_template_input(a.template_input),
         extractor_upsample: a.ex.extractor_upsample as usize,
         keypoints: a.ex.keypoints as usize,
         colour_histogram: a.ex.colour_histogram,
@@ -310,6 +316,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
             max_steps: a.max_steps,
             match_ratio: a.match_ratio,
             privileged_goal: a.privileged_goal,
+            template_input: a.template_input,
         },
         seed: a.seed,
         frames: a.frames,

@@ -14,6 +14,7 @@ use runtime::features::{
 use runtime::hal::Camera;
 use runtime::msg::{Action, Frame};
 use runtime::perception::Extractor;
+use runtime::template::GoalTemplate;
 
 use crate::episode::sample_episode;
 use crate::rng::{mix_seed, Rng};
@@ -41,6 +42,10 @@ pub struct EnvConfig {
     /// the goal's position (`kprl-train --privileged-goal`).
     #[serde(default)]
     pub privileged_goal: bool,
+    /// Append the goal template search's row ([`runtime::template`]) to `Obs::globals`
+    /// (for a network with [`runtime::policy_arch::PolicyArch::template_input`]).
+    #[serde(default)]
+    pub template_input: bool,
 }
 
 /// The privileged row: goal position in the robot frame (x ahead, y left) / 5 m, sin and
@@ -98,6 +103,7 @@ pub struct Finished {
 struct Slot {
     sim: SimBackend,
     goal: Box<Features>,
+    template: GoalTemplate,
     n_prev: usize,
     d_prev: f64,
     ret: f32,
@@ -154,6 +160,7 @@ impl<E: Extractor> Worker<E> {
             wk.slots.push(Slot {
                 sim: SimBackend::from_shared_scene(scene, wk.sim_cfg.clone()),
                 goal: Features::boxed(w, h, d),
+                template: GoalTemplate::new(w, h),
                 n_prev: 0,
                 d_prev: 0.0,
                 ret: 0.0,
@@ -186,6 +193,7 @@ impl<E: Extractor> Worker<E> {
         self.extractor
             .extract(&self.frame, &mut slot.goal)
             .map_err(|e| e.to_string())?;
+        slot.template.set_goal(&self.frame);
         slot.ret = 0.0;
         slot.d_prev = slot.sim.geodesic_to_goal();
         Ok(())
@@ -219,6 +227,10 @@ impl<E: Extractor> Worker<E> {
         out.globals.clear();
         out.globals.extend_from_slice(go);
         out.globals.extend_from_slice(gg);
+        if self.cfg.template_input {
+            out.globals
+                .extend_from_slice(&slot.template.search(&self.frame).row());
+        }
         out.w_global = fusion_weight(go, gg, n, MAX_KEYPOINTS);
         out.n_match = n;
         out.expert = slot.sim.oracle_action().unwrap_or(Action::Forward);
@@ -306,7 +318,7 @@ impl Obs {
         Obs {
             rows: [[0.0; MATCH_FEATURE_DIM]; MAX_KEYPOINTS],
             mask: [0.0; MAX_KEYPOINTS],
-            globals: Vec::with_capacity(2 * global_dim),
+            globals: Vec::with_capacity(2 * global_dim + runtime::template::TEMPLATE_ROW),
             w_global: 1.0,
             n_match: 0,
             reward: 0.0,

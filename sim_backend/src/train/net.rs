@@ -21,7 +21,8 @@ pub struct SeqInput {
     pub matches: Tensor,
     /// `[T*B, 48]`
     pub mask: Tensor,
-    /// `[T*B, 2G]`, `[g_obs, g_goal]` unscaled.
+    /// `[T*B, 2G (+3)]`, `[g_obs, g_goal]` unscaled (then the template row, if the
+    /// architecture takes it).
     pub globals: Tensor,
     /// `[T*B, 1]`
     pub w_global: Tensor,
@@ -172,9 +173,19 @@ impl Net {
         Tensor::zeros((batch, self.arch.state_dim()), DType::F32, &Device::Cpu)
     }
 
-    /// The global FC's input from `[g_obs, g_goal]` rows (`[n, 2G]`), per
-    /// [`PolicyArch::global_input`].
+    /// The global FC's input from `[g_obs, g_goal]` rows (`[n, 2G]`, then the template row
+    /// when [`PolicyArch::template_input`]), per [`PolicyArch::global_input`].
     fn global_input(&self, globals: &Tensor) -> CResult<Tensor> {
+        let g = self.arch.global_dim;
+        let descriptors = globals.narrow(1, 0, 2 * g)?;
+        let gs = self.descriptor_input(&descriptors)?;
+        match self.arch.template_len() {
+            0 => Ok(gs),
+            t => Tensor::cat(&[&gs, &globals.narrow(1, 2 * g, t)?], 1),
+        }
+    }
+
+    fn descriptor_input(&self, globals: &Tensor) -> CResult<Tensor> {
         let (g, s) = (self.arch.global_dim, self.arch.global_scale() as f64);
         match self.arch.global_input {
             GlobalInput::Concat => globals * s,

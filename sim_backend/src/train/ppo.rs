@@ -345,6 +345,13 @@ impl Trainer {
         factory: ExtractorFactory,
         resume_dir: Option<&Path>,
     ) -> Result<Self, String> {
+        if cfg.arch.template_input != cfg.env.template_input {
+            return Err(format!(
+                "arch.template_input ({}) and env.template_input ({}) differ: the network \
+                 and the environment must agree on the template row",
+                cfg.arch.template_input, cfg.env.template_input
+            ));
+        }
         let mut net = Net::new(cfg.arch, mix_seed(cfg.seed, 1)).map_err(cerr)?;
         let mut state = TrainState::default();
         let vars = net.vars();
@@ -479,7 +486,7 @@ impl Trainer {
         let t0 = std::time::Instant::now();
         let c = self.cfg.clone();
         let (t_len, n) = (c.rollout, c.n_envs());
-        let g2 = 2 * c.arch.global_dim;
+        let g2 = c.arch.globals_row_len();
         let bc = self.state.frames < c.bc_frames;
         // Probability of executing the expert's action during the warm-up (DAgger-style
         // mixing, decaying to 0 over the warm-up).
