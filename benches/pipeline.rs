@@ -39,6 +39,7 @@ use runtime::onnx_extractor::{luma_into, OnnxExtractor, OnnxExtractorConfig, Pos
 use runtime::onnx_policy::OnnxPolicy;
 use runtime::perception::Extractor;
 use runtime::policy::{Policy, PolicyInput, PolicyOutput};
+use runtime::template::GoalTemplate;
 
 /// CPU time of the calling thread, in nanoseconds.
 struct ThreadCpu;
@@ -228,6 +229,12 @@ fn bench_match_policy(c: &mut Crit) {
                 MAX_KEYPOINTS,
             ))
         })
+    });
+    // The goal template search runs in the same (match) stage.
+    let mut template = GoalTemplate::new(160, 120);
+    template.set_goal(b.lp.frame());
+    g.bench_function("goal_template_160x120", |bn| {
+        bn.iter(|| black_box(template.search(black_box(b.lp.frame()))))
     });
     g.finish();
     let n_match = matches.n_match();
