@@ -406,3 +406,49 @@ fn a_motion_that_never_finishes_times_out_and_stops() {
     assert_eq!(err, LoopError::MotionTimeout { timeout_ms: 5000 });
     assert!(matches!(r.log.borrow().last(), Some(Event::Stop(_))));
 }
+
+/// Records the template search each step; `wants` is its [`Policy::uses_template`].
+struct TemplateSpy {
+    inner: ServoPolicy,
+    wants: bool,
+    scores: Vec<f32>,
+}
+
+impl Policy for TemplateSpy {
+    fn name(&self) -> &str {
+        "template-spy"
+    }
+    fn reset(&mut self) {
+        self.inner.reset();
+    }
+    fn uses_template(&self) -> bool {
+        self.wants
+    }
+    fn step(&mut self, i: &PolicyInput<'_>, o: &mut PolicyOutput) -> Result<(), PolicyError> {
+        self.scores.push(i.template.score);
+        self.inner.step(i, o)
+    }
+}
+
+#[test]
+fn the_template_search_runs_only_for_policies_that_read_it() {
+    for wants in [false, true] {
+        let r = rig(10);
+        let spy = TemplateSpy {
+            inner: ServoPolicy::default(),
+            wants,
+            scores: Vec::new(),
+        };
+        let mut lp = build(&r, vec![0], loop_cfg(20, OverrunPolicy::Skip, 12), spy);
+        lp.run_episode(&r.goal, &mut NeverArrive).unwrap();
+        let scores = &lp.policy().scores;
+        assert_eq!(scores.len(), 12);
+        let searched = scores.iter().filter(|s| **s != 0.0).count();
+        if wants {
+            // The start view shares the scene's colours with the goal: NCC is never exactly 0.
+            assert_eq!(searched, 12, "{scores:?}");
+        } else {
+            assert_eq!(searched, 0, "searched although unused: {scores:?}");
+        }
+    }
+}

@@ -198,6 +198,8 @@ fn onnx_policy_matches_the_trainer_forward() {
         let s = trainer_sequence(&net, &steps);
         let mut p = OnnxPolicy::load(&f32_file, G).unwrap();
         assert_eq!(p.template_input(), template);
+        // The loop searches only for a policy that reads the template.
+        assert_eq!(p.uses_template(), template);
         let b = runtime_steps(&mut p, &steps);
         let d_seq = max_diff(&a, &s);
         let d_rt = max_diff(&a, &b);

@@ -12,7 +12,7 @@ use runtime::perception::Extractor;
 use runtime::placeholder::PatchExtractor;
 use runtime::policy_arch::{Fusion, PolicyArch};
 use sim_backend::train::ppo::ExtractorFactory;
-use sim_backend::train::{EnvConfig, RewardKind, TrainConfig, Trainer};
+use sim_backend::train::{EnvConfig, RewardKind, Teacher, TrainConfig, Trainer};
 use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
 
 fn factory() -> ExtractorFactory {
@@ -36,6 +36,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
             match_ratio: 0.8,
             privileged_goal: false,
             template_input: false,
+            teacher: Teacher::Oracle,
         },
         seed: 3,
         frames,

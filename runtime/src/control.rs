@@ -126,7 +126,8 @@ pub struct StepRecord {
     /// Cosine distance between the observation's and the goal's global descriptors.
     pub cos_dist: f32,
     pub w_global: f32,
-    /// The goal template search on this frame ([`crate::template`]).
+    /// The goal template search on this frame ([`crate::template`]); the default when the
+    /// policy does not use it ([`Policy::uses_template`]).
     pub template: TemplateMatch,
     pub output: PolicyOutput,
     /// The action the loop chose from `output` (greedy or sampled, per
@@ -320,6 +321,8 @@ pub struct ControlLoop<C, D, K, E, P> {
     goal: Box<Features>,
     matches: Box<MatchSet>,
     template: GoalTemplate,
+    /// The policy reads the template search ([`Policy::uses_template`]); asked once.
+    template_used: bool,
     last: StepRecord,
     /// Episodes begun so far (derives each episode's sampling stream).
     episodes_begun: u64,
@@ -368,6 +371,7 @@ where
             goal: Features::boxed(w, h, d),
             matches: Box::default(),
             template: GoalTemplate::new(w, h),
+            template_used: policy.uses_template(),
             last: StepRecord::default(),
             episodes_begun: 0,
             sampler: 0,
@@ -390,6 +394,11 @@ where
     /// Uses a fitted descriptor projection for the 3-d code (e.g. from the extractor file).
     pub fn set_descriptor_code(&mut self, code: DescriptorCode) {
         self.code = code;
+    }
+
+    /// The policy the loop drives.
+    pub fn policy(&self) -> &P {
+        &self.policy
     }
 
     /// The last step's record (for logging and recording).
@@ -532,7 +541,11 @@ where
         let n_match = self.matches.n_match();
         let cos_dist = cosine_distance(&self.obs.global, &self.goal.global);
         let w_global = fusion_weight_from_cos_dist(cos_dist, n_match, MAX_KEYPOINTS);
-        let template = self.template.search(&self.frame);
+        let template = if self.template_used {
+            self.template.search(&self.frame)
+        } else {
+            TemplateMatch::default()
+        };
         let t3 = self.clock.now();
         let mut output = PolicyOutput::default();
         let input = PolicyInput {

@@ -449,6 +449,10 @@ impl Policy for OnnxPolicy {
         self.preferred
     }
 
+    fn uses_template(&self) -> bool {
+        self.template_input
+    }
+
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
         if input.g_obs.len() != self.global_dim || input.g_goal.len() != self.global_dim {
             return Err(PolicyError::Inference(

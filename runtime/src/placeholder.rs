@@ -336,6 +336,9 @@ impl Policy for ScanServoPolicy {
     fn reset(&mut self) {
         *self = ScanServoPolicy::new(self.signal);
     }
+    fn uses_template(&self) -> bool {
+        self.signal == ScanSignal::Template
+    }
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
         if input.matches.n_match() >= 3 {
             (self.scan_step, self.turns_left, self.forward_left) = (0, 0, 0);
@@ -408,6 +411,8 @@ mod tests {
         use crate::template::TemplateMatch;
         let mut p = ScanServoPolicy::new(ScanSignal::Template);
         assert_eq!(p.name(), ScanServoPolicy::TEMPLATE_NAME);
+        assert!(p.uses_template());
+        assert!(!ScanServoPolicy::new(ScanSignal::Global).uses_template());
         let m = MatchSet::default();
         let mut out = PolicyOutput::default();
         let mut act = |p: &mut ScanServoPolicy, g_obs: [f32; 2], score: f32, offset: f32| {

@@ -61,6 +61,12 @@ pub trait Policy {
     fn preferred_action_selection(&self) -> ActionSelection {
         ActionSelection::Greedy
     }
+    /// Whether [`PolicyInput::template`] is read. The loop asks once, at construction, and
+    /// skips the goal template search (about twice the cost of matching) when it is not:
+    /// the policy then gets [`crate::template::TemplateMatch::default`].
+    fn uses_template(&self) -> bool {
+        false
+    }
 }
 
 impl<T: Policy + ?Sized> Policy for Box<T> {
@@ -75,5 +81,8 @@ impl<T: Policy + ?Sized> Policy for Box<T> {
     }
     fn preferred_action_selection(&self) -> ActionSelection {
         (**self).preferred_action_selection()
+    }
+    fn uses_template(&self) -> bool {
+        (**self).uses_template()
     }
 }

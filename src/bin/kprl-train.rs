@@ -23,7 +23,7 @@ use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
 use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
 use sim_backend::train::ppo::ExtractorFactory;
-use sim_backend::train::{EnvConfig, RewardKind, TrainConfig, Trainer, UpdateStats};
+use sim_backend::train::{EnvConfig, RewardKind, Teacher, TrainConfig, Trainer, UpdateStats};
 use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
 
 #[derive(Parser)]
@@ -89,6 +89,23 @@ enum Reward {
     SelfSupervised,
     /// Habitat's -0.01 + (d_prev - d_now) + 2.5 * 1[success] (uses the simulator's distance).
     Dense,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum TeacherArg {
+    /// The simulator's geodesic oracle (knows the map and the goal pose).
+    Oracle,
+    /// `builtin:scan-template` on the robot's own observation (restarts when overruled).
+    ScanTemplate,
+}
+
+impl TeacherArg {
+    fn teacher(self) -> Teacher {
+        match self {
+            TeacherArg::Oracle => Teacher::Oracle,
+            TeacherArg::ScanTemplate => Teacher::ScanTemplate,
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -171,6 +188,9 @@ struct TrainArgs {
     /// ONNX file is exported.
     #[arg(long)]
     privileged_goal: bool,
+    /// Who labels the imitation loss (the warm-up and --ppo-bc-coef).
+    #[arg(long, value_enum, default_value = "oracle")]
+    teacher: TeacherArg,
     /// Save a checkpoint every N updates.
     #[arg(long, default_value_t = 5)]
     checkpoint_every: u64,
@@ -208,6 +228,12 @@ struct ProbeArgs {
     /// `kprl-train --privileged-goal`); use with --variant local-only.
     #[arg(long)]
     privileged_goal: bool,
+    /// Whose actions are recorded and imitated.
+    #[arg(long, value_enum, default_value = "oracle")]
+    teacher: TeacherArg,
+    /// The networks also see the goal template search (as `kprl-train --template-input`).
+    #[arg(long)]
+    template_input: bool,
     /// Also write the reports as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -317,6 +343,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
             match_ratio: a.match_ratio,
             privileged_goal: a.privileged_goal,
             template_input: a.template_input,
+            teacher: a.teacher.teacher(),
         },
         seed: a.seed,
         frames: a.frames,
@@ -490,6 +517,9 @@ fn probe(p: ProbeArgs) -> Result<()> {
     cfg.keypoints = p.ex.keypoints as usize;
     cfg.colour_histogram = p.ex.colour_histogram;
     cfg.env.privileged_goal = p.privileged_goal;
+    cfg.env.teacher = p.teacher.teacher();
+    cfg.env.template_input = p.template_input;
+    cfg.arch = cfg.arch.with_template_input(p.template_input);
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut trainer =
         Trainer::new(cfg.clone(), scenes, factory, None).map_err(anyhow::Error::msg)?;

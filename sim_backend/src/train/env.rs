@@ -14,7 +14,9 @@ use runtime::features::{
 use runtime::hal::Camera;
 use runtime::msg::{Action, Frame};
 use runtime::perception::Extractor;
-use runtime::template::GoalTemplate;
+use runtime::placeholder::{ScanServoPolicy, ScanSignal};
+use runtime::policy::{Policy, PolicyInput, PolicyOutput};
+use runtime::template::{GoalTemplate, TemplateMatch};
 
 use crate::episode::sample_episode;
 use crate::rng::{mix_seed, Rng};
@@ -28,6 +30,31 @@ pub enum RewardKind {
     SelfSupervised,
     /// Habitat's `-0.01 + (d_prev - d_now) + 2.5 * 1[success]` (geodesic distance).
     Dense,
+}
+
+/// Whose actions label the imitation loss ([`Obs::expert`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// The simulator's geodesic oracle: privileged (it knows the map and the goal pose).
+    #[default]
+    Oracle,
+    /// `builtin:scan-template`, run on the observation the network gets, so its choices
+    /// are a function of what the robot has seen. Its plan (scan, turn back, advance)
+    /// carries on when the network overrules a step: restarting it instead labels almost
+    /// every overruled state "begin a scan" (turn left), and a network trained on that
+    /// spins on the spot (training success 0.50 -> 0.01 as the teacher's share fell).
+    ScanTemplate,
+}
+
+impl Teacher {
+    /// The hand-written policy this teacher runs, if it is one.
+    fn policy(self) -> Option<Box<dyn Policy + Send>> {
+        match self {
+            Teacher::Oracle => None,
+            Teacher::ScanTemplate => Some(Box::new(ScanServoPolicy::new(ScanSignal::Template))),
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
@@ -46,6 +73,9 @@ pub struct EnvConfig {
     /// (for a network with [`runtime::policy_arch::PolicyArch::template_input`]).
     #[serde(default)]
     pub template_input: bool,
+    /// Who labels [`Obs::expert`].
+    #[serde(default)]
+    pub teacher: Teacher,
 }
 
 /// The privileged row: goal position in the robot frame (x ahead, y left) / 5 m, sin and
@@ -104,6 +134,8 @@ struct Slot {
     sim: SimBackend,
     goal: Box<Features>,
     template: GoalTemplate,
+    /// The hand-written teacher ([`EnvConfig::teacher`]).
+    teacher: Option<Box<dyn Policy + Send>>,
     n_prev: usize,
     d_prev: f64,
     ret: f32,
@@ -161,6 +193,7 @@ impl<E: Extractor> Worker<E> {
                 sim: SimBackend::from_shared_scene(scene, wk.sim_cfg.clone()),
                 goal: Features::boxed(w, h, d),
                 template: GoalTemplate::new(w, h),
+                teacher: cfg.teacher.policy(),
                 n_prev: 0,
                 d_prev: 0.0,
                 ret: 0.0,
@@ -194,6 +227,9 @@ impl<E: Extractor> Worker<E> {
             .extract(&self.frame, &mut slot.goal)
             .map_err(|e| e.to_string())?;
         slot.template.set_goal(&self.frame);
+        if let Some(t) = slot.teacher.as_mut() {
+            t.reset();
+        }
         slot.ret = 0.0;
         slot.d_prev = slot.sim.geodesic_to_goal();
         Ok(())
@@ -227,13 +263,31 @@ impl<E: Extractor> Worker<E> {
         out.globals.clear();
         out.globals.extend_from_slice(go);
         out.globals.extend_from_slice(gg);
+        let template = if self.cfg.template_input || slot.teacher.is_some() {
+            slot.template.search(&self.frame)
+        } else {
+            TemplateMatch::default()
+        };
         if self.cfg.template_input {
-            out.globals
-                .extend_from_slice(&slot.template.search(&self.frame).row());
+            out.globals.extend_from_slice(&template.row());
         }
         out.w_global = fusion_weight(go, gg, n, MAX_KEYPOINTS);
         out.n_match = n;
-        out.expert = slot.sim.oracle_action().unwrap_or(Action::Forward);
+        out.expert = match slot.teacher.as_mut() {
+            None => slot.sim.oracle_action().unwrap_or(Action::Forward),
+            Some(teacher) => {
+                let input = PolicyInput {
+                    matches: &self.matches,
+                    g_obs: go,
+                    g_goal: gg,
+                    w_global: out.w_global,
+                    template,
+                };
+                let mut po = PolicyOutput::default();
+                teacher.step(&input, &mut po).map_err(|e| e.to_string())?;
+                po.greedy_action()
+            }
+        };
         Ok(())
     }
 
@@ -364,5 +418,70 @@ mod tests {
         for (got, want) in r.iter().zip([0.0, 0.0, 0.0, 1.0, 0.0, 0.0]) {
             assert!((got - want).abs() < 1e-5, "{r:?}");
         }
+    }
+
+    /// With `teacher = scan-template` the labels are `builtin:scan-template`'s choices on the
+    /// network's own observation: a mirror stepped on the same inputs, reset when an episode
+    /// ends, agrees with every label, also after the executed action overruled it. The
+    /// labels are not the oracle's.
+    #[test]
+    fn scan_template_teacher_labels_what_the_scan_would_do() {
+        use runtime::placeholder::PatchExtractor;
+        let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
+        let ex = PatchExtractor::new(160, 120);
+        let gdim = ex.global_dim();
+        let cfg = EnvConfig {
+            reward: RewardKind::SelfSupervised,
+            reward_cfg: RewardConfig {
+                w_match: 0.1,
+                r_success: 10.0,
+            },
+            max_steps: 40,
+            match_ratio: 0.8,
+            privileged_goal: false,
+            template_input: true,
+            teacher: Teacher::ScanTemplate,
+        };
+        let mut wk = Worker::new(ex, vec![scene], 1, cfg, 9);
+        let mut obs = vec![Obs::new(gdim)];
+        wk.reset_all(&mut obs).unwrap();
+        let mut mirror = ScanServoPolicy::new(ScanSignal::Template);
+        let (mut overruled, mut differs_from_oracle, mut kinds) = (0, 0, [0; 3]);
+        for step in 0..120 {
+            let o = &obs[0];
+            let g = &o.globals;
+            let t = &g[2 * gdim..];
+            let input = PolicyInput {
+                matches: &wk.matches,
+                g_obs: &g[..gdim],
+                g_goal: &g[gdim..2 * gdim],
+                w_global: o.w_global,
+                template: TemplateMatch {
+                    score: t[0],
+                    scale: t[1],
+                    offset: t[2],
+                },
+            };
+            let mut po = PolicyOutput::default();
+            mirror.step(&input, &mut po).unwrap();
+            assert_eq!(po.greedy_action(), o.expert, "step {step}");
+            kinds[o.expert.index()] += 1;
+            let oracle = wk.slots[0].sim.oracle_action().unwrap_or(Action::Forward);
+            differs_from_oracle += (oracle != o.expert) as u32;
+            // Mostly follow the teacher; overrule it every 9th step.
+            let a = if step % 9 == 8 {
+                overruled += 1;
+                Action::ALL[(o.expert.index() + 1) % 3]
+            } else {
+                o.expert
+            };
+            wk.step(&[a], &mut obs).unwrap();
+            if obs[0].done {
+                mirror.reset();
+            }
+        }
+        assert!(overruled > 10);
+        assert!(differs_from_oracle > 10, "{differs_from_oracle}");
+        assert!(kinds.iter().all(|k| *k > 0), "{kinds:?}");
     }
 }

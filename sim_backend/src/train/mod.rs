@@ -12,6 +12,6 @@ pub mod net;
 pub mod ppo;
 pub mod probe;
 
-pub use env::{EnvConfig, Obs, RewardKind, Worker};
+pub use env::{EnvConfig, Obs, RewardKind, Teacher, Worker};
 pub use net::{Net, SeqInput, SeqOutput};
 pub use ppo::{TrainConfig, Trainer, UpdateStats};
