@@ -1,5 +1,6 @@
 //! After warm-up, a control step allocates nothing in code we own: camera (simulator
-//! render), extractor and matching, policy, arrival check, command and motion wait, stats.
+//! render), extractor and matching, goal template search, policy, arrival check, command and
+//! motion wait, stats.
 //!
 //! A counting global allocator (`support::alloc`) counts allocations made on this test's
 //! thread while armed.
@@ -8,7 +9,8 @@ use core::time::Duration;
 use runtime::clock::SimClock;
 use runtime::control::{ControlLoop, LogisticArrival, LoopConfig, SelfArrival};
 use runtime::msg::Frame;
-use runtime::placeholder::{PatchExtractor, ServoPolicy};
+use runtime::placeholder::{PatchExtractor, ScanServoPolicy, ScanSignal};
+use runtime::policy::Policy;
 use sim_backend::episode::sample_episodes_in_scene;
 use sim_backend::{Scene, SimBackend, SimConfig};
 use std::sync::atomic::AtomicBool;
@@ -44,11 +46,13 @@ fn control_steps_do_not_allocate_after_warm_up() {
         sim.base(),
         clock,
         PatchExtractor::new(w, h),
-        ServoPolicy::default(),
+        // A policy that reads the goal template, so the loop runs the template search too.
+        ScanServoPolicy::new(ScanSignal::Template),
         LoopConfig::default(),
         Arc::new(AtomicBool::new(false)),
     )
     .unwrap();
+    assert!(lp.policy().uses_template());
     lp.begin_episode(&goal).unwrap();
     // The learned arrival rule is evaluated every step (p_min = 1 never fires: P < 1 here).
     let mut arrival = SelfArrival::Logistic(LogisticArrival {
