@@ -95,7 +95,8 @@ enum Reward {
 enum TeacherArg {
     /// The simulator's geodesic oracle (knows the map and the goal pose).
     Oracle,
-    /// `builtin:scan-template` on the robot's own observation (restarts when overruled).
+    /// `builtin:scan-template` on the robot's own observation (its plan carries on when
+    /// the network overrules it).
     ScanTemplate,
 }
 
@@ -133,7 +134,7 @@ struct TrainArgs {
     /// Environment frames to train for.
     #[arg(long, default_value_t = 1_000_000)]
     frames: u64,
-    /// Frames of imitation warm-up (oracle actions, DAgger-style mixing) before PPO; 0 = pure PPO.
+    /// Frames of imitation warm-up (the --teacher's actions, DAgger-style mixing) before PPO; 0 = pure PPO.
     #[arg(long, default_value_t = 0)]
     bc_frames: u64,
     /// Frames over which the warm-up's expert mixing decays from 1 to 0 (default: all of
@@ -179,7 +180,7 @@ struct TrainArgs {
     /// trains the warm-up on the expert's labels alone.
     #[arg(long)]
     bc_value_coef: Option<f32>,
-    /// Keep the imitation loss (cross-entropy to the oracle's label on the network's own
+    /// Keep the imitation loss (cross-entropy to the --teacher's label on the network's own
     /// states, times this weight) in the PPO loss after the warm-up; 0: pure PPO.
     #[arg(long, default_value_t = 0.0)]
     ppo_bc_coef: f32,

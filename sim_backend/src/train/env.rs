@@ -116,7 +116,7 @@ pub struct Obs {
     pub reward: f32,
     /// The action ended the episode; this observation is the first of a new one.
     pub done: bool,
-    /// The oracle expert's action for this observation (for the optional imitation warm-up).
+    /// The teacher's action for this observation ([`EnvConfig::teacher`]; the imitation label).
     pub expert: Action,
     /// Set when `done`: the finished episode's statistics.
     pub finished: Option<Finished>,

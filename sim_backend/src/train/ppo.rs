@@ -63,7 +63,7 @@ pub struct TrainConfig {
     /// 0 trains the warm-up on the expert's labels alone.
     #[serde(default)]
     pub bc_vf_coef: Option<f32>,
-    /// Weight of the imitation cross-entropy (to the oracle's label on the network's own
+    /// Weight of the imitation cross-entropy (to the teacher's label on the network's own
     /// states) kept in the PPO loss after the warm-up; 0 = pure PPO. PPO alone erodes what
     /// the warm-up taught (session 6's privileged check: 0.6 -> 0.28 training success).
     #[serde(default)]
@@ -243,7 +243,7 @@ pub struct Rows {
     glob: Vec<f32>,
     w: Vec<f32>,
     keep: Vec<f32>,
-    /// The oracle expert's action index per row.
+    /// The teacher's action index per row ([`crate::train::env::EnvConfig::teacher`]).
     pub expert: Vec<u32>,
 }
 
@@ -728,7 +728,7 @@ impl Trainer {
         let ratio =
             (logp_all.gather(&a, 1)?.squeeze(1)? - Tensor::from_slice(old_logp, m, dev)?)?.exp()?;
         let ratio_dev = (&ratio - 1.0)?.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
-        // Cross-entropy to the oracle's labels (the warm-up's loss; `ppo_bc_coef` keeps it).
+        // Cross-entropy to the teacher's labels (the warm-up's loss; `ppo_bc_coef` keeps it).
         let imitation_ce = || -> CResult<Tensor> {
             let e = Tensor::from_slice(expert, (m, 1), dev)?;
             logp_all.gather(&e, 1)?.squeeze(1)?.neg()?.mean_all()
@@ -784,7 +784,7 @@ impl Trainer {
         Ok(norm)
     }
 
-    /// Runs `chunks` rollouts of `rollout` steps in every environment with the oracle
+    /// Runs `chunks` rollouts of `rollout` steps in every environment with the teacher
     /// expert driving (no network involved) and returns the observations with the expert's
     /// labels, for [`super::probe`]. Continues the environments' episodes.
     pub fn collect_expert(&mut self, chunks: usize) -> Result<Vec<Rows>, String> {
