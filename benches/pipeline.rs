@@ -251,6 +251,7 @@ fn bench_match_policy(c: &mut Crit) {
                     g_obs: &obs.global,
                     g_goal: &goal.global,
                     w_global,
+                    memory: Default::default(),
                     template: Default::default(),
                 };
                 p.step(black_box(&input), &mut out).unwrap();

@@ -14,7 +14,9 @@ use runtime::features::COLOUR_BINS;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::onnx_policy::{OnnxPolicy, PolicyLoadError, TrainedObservation};
 use runtime::perception::Extractor;
-use runtime::placeholder::{PatchExtractor, ScanServoPolicy, ScanSignal, ServoPolicy};
+use runtime::placeholder::{
+    PatchExtractor, ScanMemoryPolicy, ScanServoPolicy, ScanSignal, ServoPolicy,
+};
 use runtime::policy::Policy;
 
 use crate::xfeat_files::{ensure_xfeat, repo_root};
@@ -43,12 +45,14 @@ pub fn extractor_file(name: &str) -> Result<Option<PathBuf>> {
 pub fn policy_file(name: &str) -> Result<Option<PathBuf>> {
     let shipped = |f: &str| repo_root().join(POLICY_DIR).join(f);
     match name {
-        "builtin:servo" | "builtin:scan-servo" | "builtin:scan-template" => Ok(None),
+        "builtin:servo" | "builtin:scan-servo" | "builtin:scan-template" | "builtin:scan-memory" => {
+            Ok(None)
+        }
         "keypointrl" => Ok(Some(shipped(POLICY_F32_FILE))),
         "keypointrl-int8" => Ok(Some(shipped(POLICY_INT8_FILE))),
         other if other.starts_with("builtin:") => bail!(
             "models.policy = {other:?}: unknown builtin; use \"keypointrl\", \
-             \"keypointrl-int8\", \"builtin:servo\", \"builtin:scan-servo\", \"builtin:scan-template\" or a path to an ONNX \
+             \"keypointrl-int8\", \"builtin:servo\", \"builtin:scan-servo\", \"builtin:scan-template\", \"builtin:scan-memory\" or a path to an ONNX \
              file"
         ),
         path => Ok(Some(PathBuf::from(path))),
@@ -94,6 +98,7 @@ pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> 
         return Ok(match cfg.models.policy.as_str() {
             "builtin:scan-servo" => Box::new(ScanServoPolicy::default()),
             "builtin:scan-template" => Box::new(ScanServoPolicy::new(ScanSignal::Template)),
+            "builtin:scan-memory" => Box::new(ScanMemoryPolicy::default()),
             _ => Box::new(ServoPolicy::default()),
         });
     };

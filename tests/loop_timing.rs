@@ -12,6 +12,8 @@ use runtime::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
 use runtime::perception::{Extractor, PerceptionError};
 use runtime::placeholder::{PatchExtractor, ServoPolicy};
 use runtime::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+use runtime::scan_memory::ScanMemory;
+use runtime::template::TemplateMatch;
 use sim_backend::episode::sample_episodes_in_scene;
 use sim_backend::{Scene, SimBackend, SimConfig};
 use std::cell::RefCell;
@@ -451,4 +453,67 @@ fn the_template_search_runs_only_for_policies_that_read_it() {
             assert_eq!(searched, 0, "searched although unused: {scores:?}");
         }
     }
+}
+
+/// Drives a fixed action script and records what the loop told it each step.
+struct MemorySpy {
+    script: [Action; 6],
+    seen: Vec<(TemplateMatch, ScanMemory, Action)>,
+}
+
+impl Policy for MemorySpy {
+    fn name(&self) -> &str {
+        "memory-spy"
+    }
+    fn reset(&mut self) {}
+    fn uses_template(&self) -> bool {
+        true
+    }
+    fn step(&mut self, i: &PolicyInput<'_>, o: &mut PolicyOutput) -> Result<(), PolicyError> {
+        let action = self.script[self.seen.len() % self.script.len()];
+        self.seen.push((i.template, i.memory, action));
+        o.logits = [0.0; 3];
+        o.logits[action.index()] = 1.0;
+        Ok(())
+    }
+}
+
+/// The scan memory the policy gets is the views' template searches and the commands that
+/// were sent: a step skipped for overrunning its deadline sends nothing and is not counted.
+#[test]
+fn the_scan_memory_counts_the_commands_sent_not_the_ones_chosen() {
+    let r = rig(0);
+    let spy = MemorySpy {
+        script: [
+            Action::TurnLeft,
+            Action::TurnLeft,
+            Action::TurnRight,
+            Action::Forward,
+            Action::Forward,
+            Action::TurnLeft,
+        ],
+        seen: Vec::new(),
+    };
+    // As in `overruns_are_counted_and_skipped_under_skip`: steps 0, 2, 4, ... overrun.
+    let mut lp = build(
+        &r,
+        vec![5, 30, 10, 25],
+        loop_cfg(20, OverrunPolicy::Skip, 36),
+        spy,
+    );
+    lp.run_episode(&r.goal, &mut NeverArrive).unwrap();
+    assert_eq!(lp.stats.commands, 18);
+    let seen = &lp.policy().seen;
+    assert_eq!(seen.len(), 36);
+    let mut expected = ScanMemory::default();
+    for (k, (template, memory, action)) in seen.iter().enumerate() {
+        expected.observe(template);
+        assert_eq!(*memory, expected, "step {k}");
+        if k % 2 == 1 {
+            expected.commit(*action);
+        }
+    }
+    // The script's turns and forwards did register (the odd steps send L, F, L, L, F, L, ...).
+    assert!(seen.iter().any(|(_, m, _)| m.turns() > 0));
+    assert!(seen.iter().any(|(_, m, _)| m.forwards() > 0));
 }

@@ -7,9 +7,11 @@
 //! trains through). Also: the int8 export stays close, and wrong files are refused.
 
 use runtime::features::{MatchSet, MATCH_FEATURE_DIM, MAX_KEYPOINTS};
+use runtime::msg::Action;
 use runtime::onnx_policy::{OnnxPolicy, PolicyLoadError};
 use runtime::policy::{Policy, PolicyInput, PolicyOutput};
 use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
+use runtime::scan_memory::ScanMemory;
 use runtime::template::{TemplateMatch, TEMPLATE_ROW};
 use sim_backend::rng::Rng;
 use sim_backend::train::{Net, SeqInput};
@@ -20,6 +22,8 @@ const STEPS: usize = 24;
 const RESET_AT: usize = 11;
 
 struct Step {
+    /// The scan memory the row's memory entries came from (default without memory).
+    memory: ScanMemory,
     rows: Vec<f32>,
     mask: Vec<f32>,
     globals: Vec<f32>,
@@ -27,9 +31,12 @@ struct Step {
     keep: f32,
 }
 
-/// Random steps; with `template`, each `globals` row ends in a random template row.
-fn random_steps(seed: u64, template: bool) -> Vec<Step> {
+/// Random steps; with `template`, each `globals` row ends in a random template row, and
+/// with `memory` then the row of a scan memory that observes those templates and commits
+/// random actions (reset with the episode).
+fn random_steps(seed: u64, template: bool, memory: bool) -> Vec<Step> {
     let mut rng = Rng::new(seed);
+    let mut scan = ScanMemory::default();
     (0..STEPS)
         .map(|t| {
             let n_match = rng.index(MAX_KEYPOINTS + 1);
@@ -49,7 +56,30 @@ fn random_steps(seed: u64, template: bool) -> Vec<Step> {
             if template {
                 globals.extend((0..TEMPLATE_ROW).map(|_| rng.range_f32(-1.0, 1.0)));
             }
+            if t == 0 || t == RESET_AT {
+                scan.reset();
+            }
+            let mut step_memory = ScanMemory::default();
+            if memory {
+                let r = &globals[2 * G..];
+                scan.observe(&TemplateMatch {
+                    score: r[0],
+                    scale: r[1],
+                    offset: r[2],
+                });
+                step_memory = scan;
+                globals.extend_from_slice(&scan.row());
+                // Mostly turns, so circles complete and the best heading matters.
+                let a = [
+                    Action::TurnLeft,
+                    Action::TurnLeft,
+                    Action::TurnRight,
+                    Action::Forward,
+                ];
+                scan.commit(a[rng.index(a.len())]);
+            }
             Step {
+                memory: step_memory,
                 rows,
                 mask,
                 globals,
@@ -137,7 +167,8 @@ fn runtime_steps(policy: &mut OnnxPolicy, steps: &[Step]) -> Vec<([f32; 3], f32)
                 g_obs: &s.globals[..G],
                 g_goal: &s.globals[G..2 * G],
                 w_global: s.w,
-                template: match s.globals.get(2 * G..) {
+                memory: s.memory,
+                template: match s.globals.get(2 * G..2 * G + TEMPLATE_ROW) {
                     Some(&[score, scale, offset]) => TemplateMatch {
                         score,
                         scale,
@@ -173,15 +204,21 @@ fn spread(a: &[([f32; 3], f32)]) -> f32 {
 
 #[test]
 fn onnx_policy_matches_the_trainer_forward() {
-    for (fusion, input, template) in [
-        (Fusion::Paper, GlobalInput::Concat, false),
-        (Fusion::GlobalOnly, GlobalInput::Concat, false),
-        (Fusion::Paper, GlobalInput::Similarity, false),
-        (Fusion::Paper, GlobalInput::Concat, true),
+    for (fusion, input, template, memory) in [
+        (Fusion::Paper, GlobalInput::Concat, false, false),
+        (Fusion::GlobalOnly, GlobalInput::Concat, false, false),
+        (Fusion::Paper, GlobalInput::Similarity, false, false),
+        (Fusion::Paper, GlobalInput::Concat, true, false),
+        (Fusion::Paper, GlobalInput::Concat, true, true),
     ] {
-        let arch = PolicyArch::new(G, fusion)
-            .with_global_input(input)
-            .with_template_input(template);
+        let arch = PolicyArch {
+            // A non-default gain with the memory: the export must carry it too.
+            descriptor_gain: if memory { 0.1 } else { 1.0 },
+            ..PolicyArch::new(G, fusion)
+        }
+        .with_global_input(input)
+        .with_template_input(template)
+        .with_memory_input(memory);
         let mut net = Net::new(arch, 7).unwrap();
         // Larger weights than the init so the outputs vary visibly.
         for (_, v) in net.vars() {
@@ -191,13 +228,14 @@ fn onnx_policy_matches_the_trainer_forward() {
         let _ = &mut net;
         let (f32_file, int8_file) = export(
             &net,
-            &format!("{}-{}-{template}", fusion.as_str(), input.as_str()),
+            &format!("{}-{}-{template}-{memory}", fusion.as_str(), input.as_str()),
         );
-        let steps = random_steps(3, template);
+        let steps = random_steps(3, template, memory);
         let a = trainer_steps(&net, &steps);
         let s = trainer_sequence(&net, &steps);
         let mut p = OnnxPolicy::load(&f32_file, G).unwrap();
         assert_eq!(p.template_input(), template);
+        assert_eq!(p.memory_input(), memory);
         // The loop searches only for a policy that reads the template.
         assert_eq!(p.uses_template(), template);
         let b = runtime_steps(&mut p, &steps);
@@ -222,12 +260,23 @@ fn onnx_policy_matches_the_trainer_forward() {
         );
         if template {
             // The template row is used: zeroing it changes what tract computes.
-            let mut blank = random_steps(3, true);
+            let mut blank = random_steps(3, true, memory);
             blank
                 .iter_mut()
                 .for_each(|s| s.globals[2 * G..].iter_mut().for_each(|v| *v = 0.0));
             let z = runtime_steps(&mut p, &blank);
             assert!(max_diff(&b, &z) > 1e-3, "the template input has no effect");
+        }
+        if memory {
+            // The memory is used: forgetting it (the template row kept) changes the output.
+            let mut forgot = random_steps(3, true, true);
+            forgot.iter_mut().for_each(|s| {
+                s.memory = ScanMemory::default();
+                s.globals.truncate(2 * G + TEMPLATE_ROW);
+                s.globals.extend_from_slice(&ScanMemory::default().row());
+            });
+            let z = runtime_steps(&mut p, &forgot);
+            assert!(max_diff(&b, &z) > 1e-3, "the memory input has no effect");
         }
 
         // int8 weights: close, and the same greedy action on almost every step.
@@ -261,7 +310,7 @@ fn perturbed_weights_are_detected() {
     // Negative control for the parity check: one changed GRU bias must show up.
     let net = Net::new(PolicyArch::new(G, Fusion::Paper), 9).unwrap();
     let (f, _) = export(&net, "control");
-    let steps = random_steps(4, false);
+    let steps = random_steps(4, false, false);
     let a = trainer_steps(&net, &steps);
     for (name, v) in net.vars() {
         if name == runtime::policy_arch::names::CORE_GRU_B_HH {

@@ -36,6 +36,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
             match_ratio: 0.8,
             privileged_goal: false,
             template_input: false,
+            memory_input: false,
             teacher: Teacher::Oracle,
         },
         seed: 3,
@@ -198,34 +199,50 @@ fn imitation_without_value_loss_leaves_the_critic_alone() {
 /// environment that disagree are refused.
 #[test]
 fn template_input_trains_and_exports() {
-    let mut cfg = config(512, 256);
-    cfg.arch = cfg.arch.with_template_input(true);
-    let mismatched = Trainer::new(cfg.clone(), scenes(), factory(), None);
-    let err = mismatched
-        .err()
-        .expect("a mismatched config must be refused");
-    assert!(err.contains("template_input"), "{err}");
-    cfg.env.template_input = true;
-    let mut t = Trainer::new(cfg.clone(), scenes(), factory(), None).unwrap();
-    while !t.done() {
-        let s = t.update().unwrap();
-        assert!(s.value_loss.is_finite() && s.grad_norm > 0.0, "{s:?}");
+    for memory in [false, true] {
+        let mut cfg = config(512, 256);
+        cfg.arch = cfg.arch.with_template_input(true);
+        let mismatched = Trainer::new(cfg.clone(), scenes(), factory(), None);
+        let err = mismatched
+            .err()
+            .expect("a mismatched config must be refused");
+        assert!(err.contains("template_input"), "{err}");
+        cfg.env.template_input = true;
+        if memory {
+            cfg.arch = cfg.arch.with_memory_input(true);
+            let err = Trainer::new(cfg.clone(), scenes(), factory(), None)
+                .err()
+                .expect("a network with the memory row and an env without it must be refused");
+            assert!(err.contains("memory_input"), "{err}");
+            cfg.env.memory_input = true;
+            cfg.env.teacher = Teacher::ScanMemory;
+        }
+        let mut t = Trainer::new(cfg.clone(), scenes(), factory(), None).unwrap();
+        while !t.done() {
+            let s = t.update().unwrap();
+            assert!(s.value_loss.is_finite() && s.grad_norm > 0.0, "{s:?}");
+        }
+        let d = dir(if memory {
+            "template-memory"
+        } else {
+            "template"
+        });
+        t.save_checkpoint(&d).unwrap();
+        let (f, q) = (d.join("p.onnx"), d.join("p_int8.onnx"));
+        models::policy::export_policy_files(
+            &cfg.arch,
+            &d.join("policy.safetensors"),
+            &f,
+            &q,
+            "smoke-template",
+            "train_smoke",
+            &Default::default(),
+        )
+        .unwrap();
+        let p = OnnxPolicy::load(&f, cfg.arch.global_dim).unwrap();
+        assert!(p.template_input());
+        assert_eq!(p.memory_input(), memory);
     }
-    let d = dir("template");
-    t.save_checkpoint(&d).unwrap();
-    let (f, q) = (d.join("p.onnx"), d.join("p_int8.onnx"));
-    models::policy::export_policy_files(
-        &cfg.arch,
-        &d.join("policy.safetensors"),
-        &f,
-        &q,
-        "smoke-template",
-        "train_smoke",
-        &Default::default(),
-    )
-    .unwrap();
-    let p = OnnxPolicy::load(&f, cfg.arch.global_dim).unwrap();
-    assert!(p.template_input());
 }
 
 /// `ppo_bc_coef > 0` keeps the imitation loss in PPO updates (reported as bc_loss, a

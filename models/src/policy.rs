@@ -369,16 +369,17 @@ pub fn policy_model(
 }
 
 /// `kprl.variant` metadata: the fusion variant, `+similarity` when the global branch is fed
-/// the per-cluster comparison, `+template` when it also sees the template search.
+/// the per-cluster comparison, `+template` when it also sees the template search
+/// (`+template+memory` with the scan memory).
 fn variant_name(arch: &PolicyArch) -> String {
     let base = match arch.global_input {
         GlobalInput::Concat => arch.fusion.as_str().to_string(),
         GlobalInput::Similarity => format!("{}+similarity", arch.fusion.as_str()),
     };
-    if arch.template_input {
-        base + "+template"
-    } else {
-        base
+    match (arch.template_input, arch.memory_input) {
+        (true, true) => base + "+template+memory",
+        (true, false) => base + "+template",
+        _ => base,
     }
 }
 

@@ -122,7 +122,7 @@ pub struct ModelsConfig {
     pub extractor: String,
     /// Policy: `keypointrl` (default) / `keypointrl-int8` (the trained policy shipped in
     /// `models/policy/`), a path to an ONNX policy file, or `builtin:servo` /
-    /// `builtin:scan-servo` / `builtin:scan-template` (placeholders).
+    /// `builtin:scan-servo` / `builtin:scan-template` / `builtin:scan-memory` (placeholders).
     pub policy: String,
     /// Model input size; camera frames are resized to it.
     pub input_width: i64,

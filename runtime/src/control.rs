@@ -21,6 +21,7 @@ use crate::hal::{Camera, Clock, DriveBase, HalError};
 use crate::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
 use crate::perception::{Extractor, PerceptionError};
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+use crate::scan_memory::ScanMemory;
 use crate::stats::{LoopStats, Stage};
 use crate::template::{GoalTemplate, TemplateMatch};
 use core::time::Duration;
@@ -323,6 +324,8 @@ pub struct ControlLoop<C, D, K, E, P> {
     template: GoalTemplate,
     /// The policy reads the template search ([`Policy::uses_template`]); asked once.
     template_used: bool,
+    /// Turns sent since the last forward step and the best template heading among them.
+    memory: ScanMemory,
     last: StepRecord,
     /// Episodes begun so far (derives each episode's sampling stream).
     episodes_begun: u64,
@@ -372,6 +375,7 @@ where
             matches: Box::default(),
             template: GoalTemplate::new(w, h),
             template_used: policy.uses_template(),
+            memory: ScanMemory::default(),
             last: StepRecord::default(),
             episodes_begun: 0,
             sampler: 0,
@@ -438,6 +442,7 @@ where
             .extract(goal_image, &mut self.goal)
             .map_err(LoopError::Perception)?;
         self.template.set_goal(goal_image);
+        self.memory.reset();
         self.policy.reset();
         self.sampler = splitmix64(self.cfg.action_seed ^ splitmix64(self.episodes_begun));
         self.episodes_begun += 1;
@@ -546,6 +551,7 @@ where
         } else {
             TemplateMatch::default()
         };
+        self.memory.observe(&template);
         let t3 = self.clock.now();
         let mut output = PolicyOutput::default();
         let input = PolicyInput {
@@ -554,6 +560,7 @@ where
             g_goal: &self.goal.global,
             w_global,
             template,
+            memory: self.memory,
         };
         self.policy
             .step(&input, &mut output)
@@ -616,6 +623,8 @@ where
         self.check_stop_request()?;
         let t_issue = self.clock.now();
         self.base.execute(action).map_err(LoopError::Base)?;
+        // Dead reckoning from what was sent, as the robot would.
+        self.memory.commit(action);
         let t5 = self.clock.now();
         self.stats
             .record_jitter(t_issue.signed_nanos_since(deadline));

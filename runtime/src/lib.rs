@@ -7,6 +7,7 @@
 //!   paper's 8-d per-match vectors, fusion weight and self-supervised reward.
 //! - [`perception`] / [`policy`]: the extractor and policy interfaces the loop calls.
 //! - [`template`]: where, and how small, the goal image appears in the current view.
+//! - [`scan_memory`]: the turns commanded since the last forward step and the best heading.
 //! - [`control`]: the fixed-latency control loop.
 //! - [`config`]: the robot TOML configuration, validated.
 //! - [`stats`]: per-stage latency histograms and the run summary.
@@ -25,6 +26,7 @@ pub mod perception;
 pub mod placeholder;
 pub mod policy;
 pub mod policy_arch;
+pub mod scan_memory;
 pub mod simd;
 pub mod stats;
 pub mod template;

@@ -27,7 +27,8 @@ use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 /// descriptors of observation and goal), `w_global` `[1, 1]` (the paper's fusion weight,
 /// computed by the runtime), `h_in` `[1, S]` (recurrent state, zeros at episode start),
 /// and optionally, last, `template` `[1, 3]` (the goal template search,
-/// [`crate::template::TemplateMatch::row`]) for a policy trained with it.
+/// [`crate::template::TemplateMatch::row`]) for a policy trained with it, or `[1, 9]` (then
+/// the loop's scan memory, [`crate::scan_memory::ScanMemory::row`]).
 /// Outputs (f32): `logits` `[1, 3]` (forward, left, right), `value` `[1, 1]`, `h_out`
 /// `[1, S]`.
 /// Metadata: [`META_CONTRACT`] = [`CONTRACT_VERSION`], [`META_NAME`], [`META_GLOBAL_DIM`],
@@ -170,6 +171,8 @@ pub struct OnnxPolicy {
     inputs: Vec<Tensor>,
     /// The file has the optional `template` input.
     template_input: bool,
+    /// ... and it is 9 wide: the scan memory follows the template row.
+    memory_input: bool,
     state: Vec<f32>,
 }
 
@@ -321,8 +324,32 @@ impl OnnxPolicy {
             vec![1, 1],
             vec![1, s],
         ];
+        let template_row = crate::template::TEMPLATE_ROW;
+        let with_memory = template_row + crate::scan_memory::MEMORY_ROW;
+        let mut memory_input = false;
         if template_input {
-            shapes.push(vec![1, crate::template::TEMPLATE_ROW]);
+            let f = model.input_fact(n_fixed).map_err(tract_err)?;
+            let width = f
+                .shape
+                .concretize()
+                .and_then(|d| d.get(1).and_then(|w| w.as_i64()));
+            memory_input = width == Some(with_memory as i64);
+            if !memory_input && width.is_some_and(|w| w != template_row as i64) {
+                return Err(PolicyLoadError::Shape {
+                    path: p,
+                    name: contract::IN_TEMPLATE,
+                    expected: format!("[1, {template_row}] or [1, {with_memory}]"),
+                    got: format!("{:?}", f.shape),
+                });
+            }
+            shapes.push(vec![
+                1,
+                if memory_input {
+                    with_memory
+                } else {
+                    template_row
+                },
+            ]);
         }
         let mut model = model;
         for (i, shape) in shapes.iter().enumerate() {
@@ -393,6 +420,7 @@ impl OnnxPolicy {
             outputs,
             inputs,
             template_input,
+            memory_input,
             state: vec![0.0; s],
         })
     }
@@ -414,6 +442,11 @@ impl OnnxPolicy {
     /// The file takes the goal template search as its seventh input.
     pub fn template_input(&self) -> bool {
         self.template_input
+    }
+
+    /// That input also carries the scan memory.
+    pub fn memory_input(&self) -> bool {
+        self.memory_input
     }
 
     /// The recurrent state after the last step.
@@ -465,7 +498,13 @@ impl Policy for OnnxPolicy {
         fill(&mut self.inputs[3], input.g_goal)?;
         fill(&mut self.inputs[4], &[input.w_global])?;
         fill(&mut self.inputs[5], &self.state)?;
-        if self.template_input {
+        if self.memory_input {
+            let mut row = [0.0; crate::template::TEMPLATE_ROW + crate::scan_memory::MEMORY_ROW];
+            let (t, m) = row.split_at_mut(crate::template::TEMPLATE_ROW);
+            t.copy_from_slice(&input.template.row());
+            m.copy_from_slice(&input.memory.row());
+            fill(&mut self.inputs[6], &row)?;
+        } else if self.template_input {
             fill(&mut self.inputs[6], &input.template.row())?;
         }
         let feed: TVec<TValue> = self

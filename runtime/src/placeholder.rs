@@ -390,6 +390,55 @@ impl Policy for ScanServoPolicy {
     }
 }
 
+/// `builtin:scan-memory`: the template scan of [`ScanServoPolicy`] as a function of the
+/// current view and the loop's [`crate::scan_memory::ScanMemory`] alone, with no state of
+/// its own. So a network that gets the same memory row can imitate it exactly, and its
+/// label stays right when the network's own choice overrules it (no plan goes stale).
+///
+/// With matches it servos on them. Otherwise: finish an advance of
+/// [`ScanMemory::ADVANCE`](crate::scan_memory::ScanMemory::ADVANCE) steps; else turn left
+/// until a circle is done; else turn (the shorter way) to face the best window seen in it,
+/// its bearing included, and step forward.
+#[derive(Default)]
+pub struct ScanMemoryPolicy {
+    servo: ServoPolicy,
+}
+
+impl ScanMemoryPolicy {
+    pub const NAME: &'static str = "placeholder-scan-memory";
+}
+
+impl Policy for ScanMemoryPolicy {
+    fn name(&self) -> &str {
+        Self::NAME
+    }
+    fn reset(&mut self) {
+        self.servo.reset();
+    }
+    fn uses_template(&self) -> bool {
+        true
+    }
+    fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
+        if input.matches.n_match() >= 3 {
+            return self.servo.step(input, out);
+        }
+        let m = &input.memory;
+        let action = if m.advancing() {
+            Action::Forward
+        } else if !m.circle_done() {
+            Action::TurnLeft
+        } else {
+            match m.turns_to_best() {
+                d if d > 0 => Action::TurnLeft,
+                d if d < 0 => Action::TurnRight,
+                _ => Action::Forward,
+            }
+        };
+        one_hot(action, out);
+        Ok(())
+    }
+}
+
 /// `out` = certainty of `action` (the hand-written policies' output).
 fn one_hot(action: Action, out: &mut PolicyOutput) {
     out.logits = [0.0; Action::COUNT];
@@ -421,6 +470,7 @@ mod tests {
                 g_obs: &g_obs,
                 g_goal: &[1.0, 0.0],
                 w_global: 1.0,
+                memory: Default::default(),
                 template: TemplateMatch {
                     score,
                     scale: 0.5,
@@ -451,6 +501,65 @@ mod tests {
         }
     }
 
+    /// `builtin:scan-memory` is a function of the memory: a circle of left turns, the
+    /// shorter way back to the best window (its bearing included), an advance of
+    /// `ADVANCE` steps, then the next circle.
+    #[test]
+    fn scan_memory_scans_a_circle_faces_the_best_window_and_advances() {
+        use crate::policy::{Policy, PolicyInput, PolicyOutput};
+        use crate::scan_memory::ScanMemory;
+        use crate::template::TemplateMatch;
+        let mut p = ScanMemoryPolicy::default();
+        assert!(p.uses_template());
+        let m = MatchSet::default();
+        let mut memory = ScanMemory::default();
+        let mut out = PolicyOutput::default();
+        let mut act = |p: &mut ScanMemoryPolicy, memory: &mut ScanMemory, score: f32| {
+            let template = TemplateMatch {
+                score,
+                scale: 0.5,
+                offset: 0.0,
+            };
+            memory.observe(&template);
+            let input = PolicyInput {
+                matches: &m,
+                g_obs: &[0.0, 1.0],
+                g_goal: &[1.0, 0.0],
+                w_global: 1.0,
+                template,
+                memory: *memory,
+            };
+            p.step(&input, &mut out).unwrap();
+            let a = out.greedy_action();
+            memory.commit(a);
+            a
+        };
+        let circle = ScanMemory::CIRCLE_TURNS;
+        for turn in 0..circle {
+            // The best view is 4 turns before the circle closes: 4 right turns back.
+            let score = if turn == circle - 4 { 0.9 } else { 0.2 };
+            assert_eq!(
+                act(&mut p, &mut memory, score),
+                Action::TurnLeft,
+                "turn {turn}"
+            );
+        }
+        for _ in 0..4 {
+            assert_eq!(act(&mut p, &mut memory, 0.2), Action::TurnRight);
+        }
+        for _ in 0..ScanMemory::ADVANCE {
+            assert_eq!(act(&mut p, &mut memory, 0.2), Action::Forward);
+        }
+        assert_eq!(
+            act(&mut p, &mut memory, 0.2),
+            Action::TurnLeft,
+            "the next circle"
+        );
+        // Stateless: a fresh policy given the same memory decides the same.
+        let mut fresh = ScanMemoryPolicy::default();
+        assert_eq!(act(&mut fresh, &mut memory, 0.2), Action::TurnLeft);
+    }
+
     /// Without matches: 31 left turns noting the similarity, back to the most similar
     /// heading, 4 steps forward, then the next scan.
     #[test]
@@ -469,6 +578,7 @@ mod tests {
                 g_obs: &obs,
                 g_goal: &goal,
                 w_global: 1.0,
+                memory: Default::default(),
                 template: Default::default(),
             };
             p.step(&input, &mut out).unwrap();
@@ -488,6 +598,7 @@ mod tests {
             g_obs: &[0.0, 1.0],
             g_goal: &goal,
             w_global: 1.0,
+            memory: Default::default(),
             template: Default::default(),
         };
         p.step(&input, &mut out).unwrap();

@@ -6,6 +6,7 @@
 use crate::config::ActionSelection;
 use crate::features::MatchSet;
 use crate::msg::Action;
+use crate::scan_memory::ScanMemory;
 use crate::template::TemplateMatch;
 
 /// What the policy sees at one step (borrowed from the loop's preallocated buffers).
@@ -18,6 +19,9 @@ pub struct PolicyInput<'a> {
     pub w_global: f32,
     /// Where the goal image's coarse colour layout best appears in this view.
     pub template: TemplateMatch,
+    /// The turns commanded since the last forward step and the best template heading among
+    /// them ([`crate::scan_memory`]); the default when the policy does not use the template.
+    pub memory: ScanMemory,
 }
 
 /// What the policy decided.

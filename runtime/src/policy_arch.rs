@@ -109,6 +109,21 @@ pub struct PolicyArch {
     /// fed as the file's optional `template` input. Absent in older files: no.
     #[serde(default)]
     pub template_input: bool,
+    /// The template row is followed by the loop's scan memory
+    /// ([`crate::scan_memory::ScanMemory::row`]); needs [`Self::template_input`]. Absent in
+    /// older files: no.
+    #[serde(default)]
+    pub memory_input: bool,
+    /// Extra factor on the descriptors' scale ([`Self::global_scale`]). Below 1 it slows
+    /// how fast the global FC can fit the 2G descriptor entries relative to the few
+    /// template and memory entries beside them (Adam moves every weight at the same rate,
+    /// so a weight's pull on the output scales with its input). Absent in older files: 1.
+    #[serde(default = "default_descriptor_gain")]
+    pub descriptor_gain: f32,
+}
+
+fn default_descriptor_gain() -> f32 {
+    1.0
 }
 
 impl PolicyArch {
@@ -121,6 +136,8 @@ impl PolicyArch {
             global_input: GlobalInput::Concat,
             global_clusters: default_global_clusters(),
             template_input: false,
+            memory_input: false,
+            descriptor_gain: default_descriptor_gain(),
         }
     }
 
@@ -130,19 +147,30 @@ impl PolicyArch {
         self
     }
 
+    /// The same network with (or without) the scan memory after the template row.
+    pub fn with_memory_input(mut self, on: bool) -> Self {
+        self.memory_input = on;
+        self
+    }
+
     /// Host row width of the trainer's `globals`: `[g_obs, g_goal]`, then the template row
-    /// when [`Self::template_input`].
+    /// when [`Self::template_input`] (and the memory row when [`Self::memory_input`]).
     pub fn globals_row_len(&self) -> usize {
         2 * self.global_dim + self.template_len()
     }
 
-    /// Template entries in the global FC's input (0 or 3).
+    /// Entries of the file's `template` input, and so in the global FC's input after the
+    /// descriptors: 0, 3 (the template row) or 9 (then the scan memory).
     pub fn template_len(&self) -> usize {
-        if self.template_input {
-            crate::template::TEMPLATE_ROW
-        } else {
-            0
+        if !self.template_input {
+            return 0;
         }
+        crate::template::TEMPLATE_ROW
+            + if self.memory_input {
+                crate::scan_memory::MEMORY_ROW
+            } else {
+                0
+            }
     }
 
     /// The same network with the global branch fed `input`.
@@ -153,6 +181,19 @@ impl PolicyArch {
 
     /// Why this architecture cannot be built, if it cannot.
     pub fn check(&self) -> Result<(), String> {
+        if !(self.descriptor_gain.is_finite() && self.descriptor_gain > 0.0) {
+            return Err(format!(
+                "descriptor gain {} must be a positive number (kprl-train --descriptor-gain)",
+                self.descriptor_gain
+            ));
+        }
+        if self.memory_input && !self.template_input {
+            return Err(
+                "the scan memory input rides on the template input: set template_input \
+                 too (kprl-train --template-input --memory-input)"
+                    .into(),
+            );
+        }
         if self.global_input == GlobalInput::Similarity
             && (self.global_clusters == 0 || !self.global_dim.is_multiple_of(self.global_clusters))
         {
@@ -178,9 +219,10 @@ impl PolicyArch {
         2 * self.hidden
     }
 
-    /// Scale applied to both global descriptors before the global FC.
+    /// Scale applied to both global descriptors before the global FC: sqrt(G) (unit-norm
+    /// descriptors become unit-variance entries) times [`Self::descriptor_gain`].
     pub fn global_scale(&self) -> f32 {
-        (self.global_dim.max(1) as f32).sqrt()
+        (self.global_dim.max(1) as f32).sqrt() * self.descriptor_gain
     }
 
     /// Every weight tensor: name and shape `[out, in]` / `[out]`.

@@ -98,6 +98,9 @@ enum TeacherArg {
     /// `builtin:scan-template` on the robot's own observation (its plan carries on when
     /// the network overrules it).
     ScanTemplate,
+    /// `builtin:scan-memory`: the same scan, a function of the view and the loop's scan
+    /// memory alone (imitable exactly with --memory-input).
+    ScanMemory,
 }
 
 impl TeacherArg {
@@ -105,6 +108,7 @@ impl TeacherArg {
         match self {
             TeacherArg::Oracle => Teacher::Oracle,
             TeacherArg::ScanTemplate => Teacher::ScanTemplate,
+            TeacherArg::ScanMemory => Teacher::ScanMemory,
         }
     }
 }
@@ -131,6 +135,16 @@ struct TrainArgs {
     /// exported file takes it as its `template` input.
     #[arg(long)]
     template_input: bool,
+    /// The template row is followed by the loop's scan memory (`runtime::scan_memory`: turns
+    /// sent since the last forward step, the best template heading among them, forward
+    /// steps since the last turn); needs --template-input.
+    #[arg(long, requires = "template_input")]
+    memory_input: bool,
+    /// Factor on the global descriptors' input scale (sqrt(G) times this). Below 1 the
+    /// global FC fits the 2G descriptor entries more slowly than the template and memory
+    /// entries beside them.
+    #[arg(long, default_value_t = 1.0)]
+    descriptor_gain: f32,
     /// Environment frames to train for.
     #[arg(long, default_value_t = 1_000_000)]
     frames: u64,
@@ -235,6 +249,12 @@ struct ProbeArgs {
     /// The networks also see the goal template search (as `kprl-train --template-input`).
     #[arg(long)]
     template_input: bool,
+    /// ... and the scan memory (as `kprl-train --memory-input`).
+    #[arg(long, requires = "template_input")]
+    memory_input: bool,
+    /// As `kprl-train --descriptor-gain`.
+    #[arg(long, default_value_t = 1.0)]
+    descriptor_gain: f32,
     /// Also write the reports as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -321,13 +341,15 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
     TrainConfig {
         arch: PolicyArch {
             global_clusters: a.global_clusters,
+            descriptor_gain: a.descriptor_gain,
             ..PolicyArch::new(global_dim, fusion)
         }
         .with_global_input(match a.global_input {
             GlobalInputArg::Concat => GlobalInput::Concat,
             GlobalInputArg::Similarity => GlobalInput::Similarity,
         })
-        .with_template_input(a.template_input),
+        .with_template_input(a.template_input)
+        .with_memory_input(a.memory_input),
         extractor_upsample: a.ex.extractor_upsample as usize,
         keypoints: a.ex.keypoints as usize,
         colour_histogram: a.ex.colour_histogram,
@@ -344,6 +366,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
             match_ratio: a.match_ratio,
             privileged_goal: a.privileged_goal,
             template_input: a.template_input,
+            memory_input: a.memory_input,
             teacher: a.teacher.teacher(),
         },
         seed: a.seed,
@@ -520,7 +543,11 @@ fn probe(p: ProbeArgs) -> Result<()> {
     cfg.env.privileged_goal = p.privileged_goal;
     cfg.env.teacher = p.teacher.teacher();
     cfg.env.template_input = p.template_input;
-    cfg.arch = cfg.arch.with_template_input(p.template_input);
+    cfg.env.memory_input = p.memory_input;
+    cfg.arch = cfg
+        .arch
+        .with_template_input(p.template_input)
+        .with_memory_input(p.memory_input);
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut trainer =
         Trainer::new(cfg.clone(), scenes, factory, None).map_err(anyhow::Error::msg)?;
@@ -554,7 +581,13 @@ fn probe(p: ProbeArgs) -> Result<()> {
     let mut reports = Vec::new();
     for v in variants {
         let t1 = std::time::Instant::now();
-        let arch = PolicyArch::new(global_dim, fusion_of(v));
+        // The recorded rows carry the template (and memory) rows when the config asked.
+        let arch = PolicyArch {
+            descriptor_gain: p.descriptor_gain,
+            ..PolicyArch::new(global_dim, fusion_of(v))
+        }
+        .with_template_input(cfg.arch.template_input)
+        .with_memory_input(cfg.arch.memory_input);
         let r = imitation_probe(&data, &val, n_envs, t_len, arch, &pc)?;
         println!(
             "\n{}: {} training rows, {} held-out; expert prior F/L/R {:.2}/{:.2}/{:.2}; prior CE {:.3}, majority accuracy {:.3} ({:.0} s)",

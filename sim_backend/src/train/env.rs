@@ -14,8 +14,9 @@ use runtime::features::{
 use runtime::hal::Camera;
 use runtime::msg::{Action, Frame};
 use runtime::perception::Extractor;
-use runtime::placeholder::{ScanServoPolicy, ScanSignal};
+use runtime::placeholder::{ScanMemoryPolicy, ScanServoPolicy, ScanSignal};
 use runtime::policy::{Policy, PolicyInput, PolicyOutput};
+use runtime::scan_memory::ScanMemory;
 use runtime::template::{GoalTemplate, TemplateMatch};
 
 use crate::episode::sample_episode;
@@ -45,6 +46,10 @@ pub enum Teacher {
     /// every overruled state "begin a scan" (turn left), and a network trained on that
     /// spins on the spot (training success 0.50 -> 0.01 as the teacher's share fell).
     ScanTemplate,
+    /// `builtin:scan-memory`: the same scan as a function of the view and the loop's scan
+    /// memory ([`runtime::scan_memory`]) alone, so no plan goes stale when overruled, and a
+    /// network given the memory row (`memory_input`) sees everything its choice depends on.
+    ScanMemory,
 }
 
 impl Teacher {
@@ -53,6 +58,7 @@ impl Teacher {
         match self {
             Teacher::Oracle => None,
             Teacher::ScanTemplate => Some(Box::new(ScanServoPolicy::new(ScanSignal::Template))),
+            Teacher::ScanMemory => Some(Box::new(ScanMemoryPolicy::default())),
         }
     }
 }
@@ -73,6 +79,10 @@ pub struct EnvConfig {
     /// (for a network with [`runtime::policy_arch::PolicyArch::template_input`]).
     #[serde(default)]
     pub template_input: bool,
+    /// Append the scan memory's row ([`runtime::scan_memory::ScanMemory::row`]) after the
+    /// template row (for [`runtime::policy_arch::PolicyArch::memory_input`]).
+    #[serde(default)]
+    pub memory_input: bool,
     /// Who labels [`Obs::expert`].
     #[serde(default)]
     pub teacher: Teacher,
@@ -136,6 +146,8 @@ struct Slot {
     template: GoalTemplate,
     /// The hand-written teacher ([`EnvConfig::teacher`]).
     teacher: Option<Box<dyn Policy + Send>>,
+    /// The turns sent since the last forward step, as the runtime's loop keeps them.
+    memory: ScanMemory,
     n_prev: usize,
     d_prev: f64,
     ret: f32,
@@ -194,6 +206,7 @@ impl<E: Extractor> Worker<E> {
                 goal: Features::boxed(w, h, d),
                 template: GoalTemplate::new(w, h),
                 teacher: cfg.teacher.policy(),
+                memory: ScanMemory::default(),
                 n_prev: 0,
                 d_prev: 0.0,
                 ret: 0.0,
@@ -230,6 +243,7 @@ impl<E: Extractor> Worker<E> {
         if let Some(t) = slot.teacher.as_mut() {
             t.reset();
         }
+        slot.memory.reset();
         slot.ret = 0.0;
         slot.d_prev = slot.sim.geodesic_to_goal();
         Ok(())
@@ -268,8 +282,12 @@ impl<E: Extractor> Worker<E> {
         } else {
             TemplateMatch::default()
         };
+        slot.memory.observe(&template);
         if self.cfg.template_input {
             out.globals.extend_from_slice(&template.row());
+        }
+        if self.cfg.memory_input {
+            out.globals.extend_from_slice(&slot.memory.row());
         }
         out.w_global = fusion_weight(go, gg, n, MAX_KEYPOINTS);
         out.n_match = n;
@@ -281,6 +299,7 @@ impl<E: Extractor> Worker<E> {
                     g_obs: go,
                     g_goal: gg,
                     w_global: out.w_global,
+                    memory: slot.memory,
                     template,
                 };
                 let mut po = PolicyOutput::default();
@@ -309,6 +328,7 @@ impl<E: Extractor> Worker<E> {
         for (i, &a) in actions.iter().enumerate() {
             let slot = &mut self.slots[i];
             slot.sim.step(a);
+            slot.memory.commit(a);
             let success = slot.sim.is_success();
             let timeout = slot.sim.steps() >= self.cfg.max_steps;
             if success || timeout {
@@ -372,7 +392,9 @@ impl Obs {
         Obs {
             rows: [[0.0; MATCH_FEATURE_DIM]; MAX_KEYPOINTS],
             mask: [0.0; MAX_KEYPOINTS],
-            globals: Vec::with_capacity(2 * global_dim + runtime::template::TEMPLATE_ROW),
+            globals: Vec::with_capacity(
+                2 * global_dim + runtime::template::TEMPLATE_ROW + runtime::scan_memory::MEMORY_ROW,
+            ),
             w_global: 1.0,
             n_match: 0,
             reward: 0.0,
@@ -440,6 +462,7 @@ mod tests {
             match_ratio: 0.8,
             privileged_goal: false,
             template_input: true,
+            memory_input: false,
             teacher: Teacher::ScanTemplate,
         };
         let mut wk = Worker::new(ex, vec![scene], 1, cfg, 9);
@@ -456,6 +479,7 @@ mod tests {
                 g_obs: &g[..gdim],
                 g_goal: &g[gdim..2 * gdim],
                 w_global: o.w_global,
+                memory: Default::default(),
                 template: TemplateMatch {
                     score: t[0],
                     scale: t[1],
@@ -483,5 +507,76 @@ mod tests {
         assert!(overruled > 10);
         assert!(differs_from_oracle > 10, "{differs_from_oracle}");
         assert!(kinds.iter().all(|k| *k > 0), "{kinds:?}");
+    }
+
+    /// With `memory_input` the template row is followed by the scan memory, which is the
+    /// loop's own (views observed, executed actions committed, reset at episode start),
+    /// and `teacher = scan-memory` labels are `builtin:scan-memory` on exactly that input.
+    #[test]
+    fn scan_memory_row_is_the_loops_memory_and_labels_follow_it() {
+        use runtime::placeholder::PatchExtractor;
+        use runtime::scan_memory::MEMORY_ROW;
+        use runtime::template::TEMPLATE_ROW;
+        let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
+        let ex = PatchExtractor::new(160, 120);
+        let gdim = ex.global_dim();
+        let cfg = EnvConfig {
+            reward: RewardKind::SelfSupervised,
+            reward_cfg: RewardConfig {
+                w_match: 0.1,
+                r_success: 10.0,
+            },
+            max_steps: 90,
+            match_ratio: 0.8,
+            privileged_goal: false,
+            template_input: true,
+            memory_input: true,
+            teacher: Teacher::ScanMemory,
+        };
+        let mut wk = Worker::new(ex, vec![scene], 1, cfg, 5);
+        let mut obs = vec![Obs::new(gdim)];
+        wk.reset_all(&mut obs).unwrap();
+        let mut memory = ScanMemory::default();
+        let mut mirror = ScanMemoryPolicy::default();
+        let (mut kinds, mut circles) = ([0; 3], 0);
+        for step in 0..200 {
+            let o = &obs[0];
+            let g = &o.globals;
+            assert_eq!(g.len(), 2 * gdim + TEMPLATE_ROW + MEMORY_ROW);
+            let t = &g[2 * gdim..];
+            let template = TemplateMatch {
+                score: t[0],
+                scale: t[1],
+                offset: t[2],
+            };
+            memory.observe(&template);
+            assert_eq!(&t[TEMPLATE_ROW..], &memory.row()[..], "step {step}");
+            circles += memory.circle_done() as u32;
+            let input = PolicyInput {
+                matches: &wk.matches,
+                g_obs: &g[..gdim],
+                g_goal: &g[gdim..2 * gdim],
+                w_global: o.w_global,
+                template,
+                memory,
+            };
+            let mut po = PolicyOutput::default();
+            mirror.step(&input, &mut po).unwrap();
+            assert_eq!(po.greedy_action(), o.expert, "step {step}");
+            kinds[o.expert.index()] += 1;
+            // Overrule the teacher every 7th step; the memory records what was done.
+            let a = if step % 7 == 6 {
+                Action::ALL[(o.expert.index() + 1) % 3]
+            } else {
+                o.expert
+            };
+            wk.step(&[a], &mut obs).unwrap();
+            memory.commit(a);
+            if obs[0].done {
+                memory.reset();
+            }
+        }
+        assert!(circles > 0, "no scan was completed");
+        assert!(kinds[0] > 0 && kinds[1] > 0, "{kinds:?}");
     }
 }

@@ -116,9 +116,21 @@ impl Net {
                 bound = 0.01;
             }
             let n: usize = shape.iter().product();
-            let data: Vec<f32> = (0..n)
+            let mut data: Vec<f32> = (0..n)
                 .map(|_| rng.range_f64(-bound, bound) as f32)
                 .collect();
+            let t = arch.template_len();
+            if name == names::GLOBAL_FC_W && t > 0 {
+                // The few template (and memory) columns get their own fan-in: with the
+                // descriptors' 4096-wide one they would start ~30x weaker than the
+                // descriptor block they are summed with.
+                let (width, tb) = (shape[1], 1.0 / (t as f64).sqrt());
+                for row in data.chunks_exact_mut(width) {
+                    for v in &mut row[width - t..] {
+                        *v = rng.range_f64(-tb, tb) as f32;
+                    }
+                }
+            }
             let t = Tensor::from_vec(data, shape.as_slice(), &Device::Cpu)?;
             vars.insert(name, Var::from_tensor(&t)?);
         }

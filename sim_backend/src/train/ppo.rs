@@ -352,6 +352,13 @@ impl Trainer {
                 cfg.arch.template_input, cfg.env.template_input
             ));
         }
+        if cfg.arch.memory_input != cfg.env.memory_input {
+            return Err(format!(
+                "arch.memory_input ({}) and env.memory_input ({}) differ: the network and \
+                 the environment must agree on the scan memory row",
+                cfg.arch.memory_input, cfg.env.memory_input
+            ));
+        }
         let mut net = Net::new(cfg.arch, mix_seed(cfg.seed, 1)).map_err(cerr)?;
         let mut state = TrainState::default();
         let vars = net.vars();
@@ -789,7 +796,7 @@ impl Trainer {
     /// labels, for [`super::probe`]. Continues the environments' episodes.
     pub fn collect_expert(&mut self, chunks: usize) -> Result<Vec<Rows>, String> {
         let (t_len, n) = (self.cfg.rollout, self.cfg.n_envs());
-        let g2 = 2 * self.cfg.arch.global_dim;
+        let g2 = self.cfg.arch.globals_row_len();
         let mut out = Vec::with_capacity(chunks);
         for _ in 0..chunks {
             let mut rows = Rows::new(t_len * n, g2);

@@ -102,8 +102,8 @@ struct Args {
     extractor: Option<String>,
 
     /// Policy (overrides models.policy): `keypointrl`, `keypointrl-int8` (shipped in
-    /// models/policy/), `builtin:servo` / `builtin:scan-servo` / `builtin:scan-template`
-    /// (placeholders) or an ONNX file.
+    /// models/policy/), `builtin:servo` / `builtin:scan-servo` / `builtin:scan-template` /
+    /// `builtin:scan-memory` (placeholders) or an ONNX file.
     #[arg(long, value_name = "NAME|FILE")]
     policy: Option<String>,
 
