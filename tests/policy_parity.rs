@@ -367,6 +367,37 @@ fn policy_with_the_wrong_input_size_is_refused() {
     );
     assert!(msg.contains("[1, 48, 8]") && msg.contains("32"), "{msg}");
 
+    // A `template` input that is neither the template row (3) nor it plus the memory (9).
+    let tnet = Net::new(
+        PolicyArch::new(G, Fusion::Paper).with_template_input(true),
+        5,
+    )
+    .unwrap();
+    export(&tnet, "sizes-template");
+    let tw = models::policy::read_safetensors(&tmp("sizes-template.safetensors")).unwrap();
+    let mut mt =
+        models::policy::policy_model(&tnet.arch, &tw, false, "bad", "test", &Default::default())
+            .unwrap();
+    mt.graph.as_mut().unwrap().input[6] = models::onnx::value_info("template", &[1, 5]);
+    let bad_t = tmp("bad_template.onnx");
+    std::fs::write(&bad_t, models::onnx::encode(&mt)).unwrap();
+    let e = OnnxPolicy::load(&bad_t, G).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(
+            e,
+            PolicyLoadError::Shape {
+                name: "template",
+                ..
+            }
+        ),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("[1, 3] or [1, 9]") && msg.contains('5'),
+        "{msg}"
+    );
+
     // An extractor-contract file (or anything without the policy contract) is refused too.
     let mut m2 =
         models::policy::policy_model(&net.arch, &w, false, "bad", "test", &Default::default())
