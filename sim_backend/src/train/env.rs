@@ -442,6 +442,23 @@ mod tests {
         }
     }
 
+    /// A training env with the template row, labelled by `teacher`.
+    fn teacher_env(max_steps: u32, teacher: Teacher, memory_input: bool) -> EnvConfig {
+        EnvConfig {
+            reward: RewardKind::SelfSupervised,
+            reward_cfg: RewardConfig {
+                w_match: 0.1,
+                r_success: 10.0,
+            },
+            max_steps,
+            match_ratio: 0.8,
+            privileged_goal: false,
+            template_input: true,
+            memory_input,
+            teacher,
+        }
+    }
+
     /// With `teacher = scan-template` the labels are `builtin:scan-template`'s choices on the
     /// network's own observation: a mirror stepped on the same inputs, reset when an episode
     /// ends, agrees with every label, also after the executed action overruled it. The
@@ -452,19 +469,7 @@ mod tests {
         let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
         let ex = PatchExtractor::new(160, 120);
         let gdim = ex.global_dim();
-        let cfg = EnvConfig {
-            reward: RewardKind::SelfSupervised,
-            reward_cfg: RewardConfig {
-                w_match: 0.1,
-                r_success: 10.0,
-            },
-            max_steps: 40,
-            match_ratio: 0.8,
-            privileged_goal: false,
-            template_input: true,
-            memory_input: false,
-            teacher: Teacher::ScanTemplate,
-        };
+        let cfg = teacher_env(40, Teacher::ScanTemplate, false);
         let mut wk = Worker::new(ex, vec![scene], 1, cfg, 9);
         let mut obs = vec![Obs::new(gdim)];
         wk.reset_all(&mut obs).unwrap();
@@ -520,19 +525,7 @@ mod tests {
         let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
         let ex = PatchExtractor::new(160, 120);
         let gdim = ex.global_dim();
-        let cfg = EnvConfig {
-            reward: RewardKind::SelfSupervised,
-            reward_cfg: RewardConfig {
-                w_match: 0.1,
-                r_success: 10.0,
-            },
-            max_steps: 90,
-            match_ratio: 0.8,
-            privileged_goal: false,
-            template_input: true,
-            memory_input: true,
-            teacher: Teacher::ScanMemory,
-        };
+        let cfg = teacher_env(90, Teacher::ScanMemory, true);
         let mut wk = Worker::new(ex, vec![scene], 1, cfg, 5);
         let mut obs = vec![Obs::new(gdim)];
         wk.reset_all(&mut obs).unwrap();
