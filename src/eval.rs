@@ -53,6 +53,9 @@ pub struct EpisodeEval {
     pub spl: f64,
     pub steps: u32,
     pub ret: f64,
+    /// The smallest geodesic distance to the goal over the episode, m: with `success`
+    /// false and this below 1, the robot got there but never faced the goal's way.
+    pub closest_m: f64,
 }
 
 /// Steps where the keypoint stop rule fired vs where the oracle said success.
@@ -91,6 +94,9 @@ pub struct EvalResult {
     pub spl: f64,
     pub average_return: f64,
     pub mean_steps: f64,
+    /// Episodes that came within 1 m of the goal at some step (success needs that and the
+    /// goal's heading within 20 degrees).
+    pub reached_rate: f64,
     /// The self-arrival rule judged on every step of the oracle run.
     pub detector: Option<DetectorCounts>,
     /// That rule (`control.arrival`), described.
@@ -107,12 +113,14 @@ struct Judge<'a> {
     counts: DetectorCounts,
     n_first: Option<usize>,
     n_last: usize,
+    closest_m: f64,
 }
 
 impl ArrivalCheck for Judge<'_> {
     fn arrived(&mut self, r: &StepRecord) -> bool {
         self.n_first.get_or_insert(r.n_match);
         self.n_last = r.n_match;
+        self.closest_m = self.closest_m.min(self.sim.geodesic_to_goal());
         let truth = self.sim.is_success();
         let fired = self.detector.fires(r);
         match (fired, truth) {
@@ -200,6 +208,7 @@ fn run_share(
             counts: DetectorCounts::default(),
             n_first: None,
             n_last: 0,
+            closest_m: ep.geodesic_m,
         };
         // The episode's id, not this thread's count, picks its sampling stream (same actions
         // whatever --threads is).
@@ -209,6 +218,7 @@ fn run_share(
             .with_context(|| format!("episode {} (scene {})", ep.id, ep.scene_seed))?;
         let outcome = sim.outcome()?;
         let c = judge.counts;
+        let closest_m = judge.closest_m.min(outcome.final_geodesic);
         counts.true_pos += c.true_pos;
         counts.false_pos += c.false_pos;
         counts.false_neg += c.false_neg;
@@ -226,6 +236,7 @@ fn run_share(
                 } else {
                     0.0
                 },
+            closest_m,
         });
     }
     Ok((out, counts, names.0, names.1))
@@ -272,6 +283,7 @@ pub fn evaluate(
         spl: eps.iter().map(|e| e.spl).sum::<f64>() / n,
         average_return: eps.iter().map(|e| e.ret).sum::<f64>() / n,
         mean_steps: eps.iter().map(|e| e.steps as f64).sum::<f64>() / n,
+        reached_rate: eps.iter().filter(|e| e.closest_m < 1.0).count() as f64 / n,
         detector: (spec.arrival == Arrival::Oracle).then_some(counts),
         detector_rule: detector.describe(),
         spec: spec.clone(),
@@ -284,13 +296,13 @@ pub fn evaluate(
 /// The paper's Table I columns as Markdown.
 pub fn markdown_table(results: &[EvalResult]) -> String {
     let mut s = String::from(
-        "| algorithm | extractor | policy | arrival | episodes | average return | success rate | SPL | mean steps |\n\
-         |---|---|---|---|---|---|---|---|---|\n",
+        "| algorithm | extractor | policy | arrival | episodes | average return | success rate | SPL | mean steps | reached < 1 m |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in results {
         let arrival = r.spec.arrival.describe();
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.4} | {:.4} | {:.4} | {:.1} |\n",
+            "| {} | {} | {} | {} | {} | {:.4} | {:.4} | {:.4} | {:.1} | {:.4} |\n",
             r.spec.algorithm,
             r.extractor_name,
             r.policy_name,
@@ -299,7 +311,8 @@ pub fn markdown_table(results: &[EvalResult]) -> String {
             r.average_return,
             r.success_rate,
             r.spl,
-            r.mean_steps
+            r.mean_steps,
+            r.reached_rate
         ));
     }
     let det: Vec<&EvalResult> = results.iter().filter(|r| r.detector.is_some()).collect();

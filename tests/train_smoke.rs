@@ -58,6 +58,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
         bc_vf_coef: None,
         ppo_bc_coef: 0.0,
         ent_coef: 0.01,
+        init_from: None,
         max_grad_norm: 0.5,
         adam_eps: 1e-5,
     }
@@ -136,6 +137,33 @@ fn imitation_then_ppo_learns_checkpoints_resume_and_export() {
     }
     r.update().unwrap();
     assert_eq!(r.state.frames, 4096 + 256);
+
+    // init_from: a new run (own counters, optimiser) that starts from the saved weights...
+    let mut cfg3 = cfg.clone();
+    (cfg3.frames, cfg3.bc_frames, cfg3.init_from) = (256, 0, Some(d.clone()));
+    let f = Trainer::new(cfg3.clone(), scenes(), factory(), None).unwrap();
+    assert_eq!((f.state.frames, f.state.update), (0, 0));
+    for ((n1, v1), (_, v2)) in t.net.vars().iter().zip(f.net.vars()) {
+        let a: Vec<f32> = v1.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = v2.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, b, "{n1} not taken from init_from");
+    }
+    drop(f);
+    // ...and only from a run of the same architecture.
+    cfg3.arch = PolicyArch::new(cfg.arch.global_dim, Fusion::GlobalOnly);
+    let err = Trainer::new(cfg3.clone(), scenes(), factory(), None)
+        .err()
+        .expect("a global-only run must not start from KeypointRL weights");
+    assert!(
+        err.contains("init_from") && err.contains("architecture"),
+        "{err}"
+    );
+    cfg3.init_from = Some(d.join("missing"));
+    cfg3.arch = cfg.arch;
+    let err = Trainer::new(cfg3, scenes(), factory(), None)
+        .err()
+        .expect("no such folder");
+    assert!(err.contains("train_config.json"), "{err}");
 
     // Export and run in the runtime.
     let st = d.join("policy.safetensors");

@@ -198,6 +198,11 @@ struct TrainArgs {
     /// states, times this weight) in the PPO loss after the warm-up; 0: pure PPO.
     #[arg(long, default_value_t = 0.0)]
     ppo_bc_coef: f32,
+    /// Start from the weights of a finished run (a kprl-train --out folder) with the same
+    /// --variant and input flags; the optimiser, LR schedule and frame count start afresh,
+    /// so --frames counts this run's frames only. For a PPO fine-tune after imitation.
+    #[arg(long, value_name = "DIR")]
+    init_from: Option<PathBuf>,
     /// Learner sanity check, not deployable: the network's first match row is the true goal
     /// pose relative to the robot instead of a match (use with --variant local-only). No
     /// ONNX file is exported.
@@ -388,6 +393,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
         bc_vf_coef: a.bc_value_coef,
         ppo_bc_coef: a.ppo_bc_coef,
         ent_coef: a.ent_coef,
+        init_from: a.init_from.clone(),
         max_grad_norm: 0.5,
         adam_eps: 1e-5,
     }

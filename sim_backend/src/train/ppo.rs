@@ -69,6 +69,12 @@ pub struct TrainConfig {
     #[serde(default)]
     pub ppo_bc_coef: f32,
     pub ent_coef: f32,
+    /// A finished run's folder (`policy.safetensors` + `train_config.json`, same
+    /// architecture) whose weights this run starts from, with a fresh optimiser, schedule
+    /// and frame count: continued training under other settings (a PPO fine-tune after an
+    /// imitation run). `None` = fresh weights from the seed.
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
     pub max_grad_norm: f32,
     pub adam_eps: f64,
 }
@@ -336,6 +342,31 @@ fn cerr(e: candle_core::Error) -> String {
     format!("{e}")
 }
 
+/// Loads `dir`'s weights into `net` after checking that `dir`'s run had the same
+/// architecture (the shapes alone do not tell, e.g., a descriptor gain apart).
+fn load_initial_weights(net: &mut Net, arch: &PolicyArch, dir: &Path) -> Result<(), String> {
+    let p = dir.join("train_config.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| {
+        format!(
+            "init_from: {}: {e} (expected a folder written by kprl-train)",
+            p.display()
+        )
+    })?;
+    let theirs: TrainConfig =
+        serde_json::from_str(&text).map_err(|e| format!("init_from: {}: {e}", p.display()))?;
+    if theirs.arch != *arch {
+        return Err(format!(
+            "init_from: {} was trained with architecture {:?}, this run has {:?}: pass the \
+             same --variant and input flags as that run",
+            dir.display(),
+            theirs.arch,
+            arch
+        ));
+    }
+    net.load(&dir.join("policy.safetensors"))
+        .map_err(|e| format!("init_from: {e}"))
+}
+
 impl Trainer {
     /// Starts workers and a fresh network (or resumes from `resume_dir` when it holds a
     /// checkpoint).
@@ -363,6 +394,10 @@ impl Trainer {
         let mut state = TrainState::default();
         let vars = net.vars();
         let mut adam = Adam::zeros(&vars).map_err(cerr)?;
+        let resuming = resume_dir.is_some_and(|d| d.join("train_state.json").exists());
+        if let (Some(dir), false) = (&cfg.init_from, resuming) {
+            load_initial_weights(&mut net, &cfg.arch, dir)?;
+        }
         if let Some(dir) = resume_dir {
             let st = dir.join("train_state.json");
             if st.exists() {

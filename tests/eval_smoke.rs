@@ -1,0 +1,86 @@
+//! `kprl::eval` (what `kprl-eval` runs) on a few held-out episodes with the built-in
+//! extractor and the scan-memory policy: per-episode results do not depend on the thread
+//! count, and the per-episode figures agree with each other (a success came within 1 m,
+//! nothing comes closer than 0 or ends farther than it ever was).
+
+use std::path::PathBuf;
+
+use kprl::eval::{evaluate, markdown_table, Arrival, EvalSpec};
+use runtime::config::Config;
+use runtime::features::RewardConfig;
+use sim_backend::EpisodeSet;
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn evaluation_is_thread_independent_and_its_distances_are_consistent() {
+    let set = EpisodeSet::load(&repo_root().join("models/eval/test_episodes.json")).unwrap();
+    // Three episodes from each of the first two scenes.
+    let first = set.episodes[0].scene_seed;
+    let mut episodes: Vec<_> = set
+        .episodes
+        .iter()
+        .filter(|e| e.scene_seed == first)
+        .take(3)
+        .cloned()
+        .collect();
+    episodes.extend(
+        set.episodes
+            .iter()
+            .filter(|e| e.scene_seed != first)
+            .take(3)
+            .cloned(),
+    );
+    let spec = EvalSpec {
+        algorithm: "scan-memory".into(),
+        extractor: "builtin:patch".into(),
+        policy: "builtin:scan-memory".into(),
+        arrival: Arrival::Oracle,
+    };
+    let cfg = Config::default();
+    let reward = RewardConfig {
+        w_match: 0.1,
+        r_success: 10.0,
+    };
+    let one = evaluate(&spec, &cfg, &episodes, 1, reward).unwrap();
+    let two = evaluate(&spec, &cfg, &episodes, 2, reward).unwrap();
+    assert_eq!(one.episodes.len(), episodes.len());
+    for (a, b) in one.episodes.iter().zip(&two.episodes) {
+        assert_eq!(
+            (a.id, a.success, a.steps, a.closest_m.to_bits()),
+            (b.id, b.success, b.steps, b.closest_m.to_bits()),
+            "episode {} differs between 1 and 2 threads",
+            a.id
+        );
+    }
+    let mut moved_closer = 0;
+    for (r, ep) in one.episodes.iter().zip(&episodes) {
+        assert_eq!(r.id, ep.id);
+        assert!(
+            r.closest_m >= 0.0 && r.closest_m <= ep.geodesic_m + 1e-9,
+            "episode {}: closest {} m, start {} m",
+            r.id,
+            r.closest_m,
+            ep.geodesic_m
+        );
+        if r.success {
+            assert!(r.closest_m < 1.0 && r.spl > 0.0, "{r:?}");
+        } else {
+            assert!(
+                r.spl == 0.0 && r.steps == cfg.control.max_steps as u32,
+                "{r:?}"
+            );
+        }
+        moved_closer += usize::from(r.closest_m < ep.geodesic_m - 0.2);
+    }
+    assert!(
+        moved_closer > 0,
+        "no episode got 0.2 m closer than its start: {:?}",
+        one.episodes
+    );
+    assert!(one.reached_rate >= one.success_rate);
+    let table = markdown_table(&[one]);
+    assert!(table.contains("| reached < 1 m |"), "{table}");
+}
