@@ -11,8 +11,10 @@
 //! starts where the goal is in view, how often does the best-scoring heading see it?
 //!
 //! `cargo run --release --example start_visibility [--colour-histogram] [--keypoints N]
-//! [--extractor FILE] [--obs-zoom Z]...` (~1 min; the render size is the extractor's input
-//! size).
+//! [--extractor FILE] [--obs-zoom Z]... [--json FILE]` (~1 min; the render size is the
+//! extractor's input size). `--json` writes one row per episode (id, the best heading's
+//! covisibility, the best-template heading's, that heading's error to the goal's bearing),
+//! to join with `kprl-eval --json` results: did a failed episode have the goal in view?
 use std::sync::Arc;
 
 use runtime::features::{cosine_distance, match_features, DescriptorCode, Features, MatchSet};
@@ -83,6 +85,7 @@ fn main() -> anyhow::Result<()> {
     let mut views: Vec<(f32, f64, f32)> = Vec::new();
     let mut tmpl_hit = Vec::new();
     let mut tmpl_err = Vec::new();
+    let mut rows = Vec::new();
     for ep in &set.episodes {
         let scene = match &scene_cache {
             Some((s, sc)) if *s == ep.scene_seed => sc.clone(),
@@ -130,6 +133,12 @@ fn main() -> anyhow::Result<()> {
         }
         best_n.push(bn);
         tmpl_hit.push((best_covis, bt_cov, g_cov));
+        rows.push(serde_json::json!({
+            "id": ep.id,
+            "best_covisibility": best_covis,
+            "template_heading_covisibility": bt_cov,
+            "template_heading_error_deg": wrap_angle(bt_yaw - bearing).abs().to_degrees(),
+        }));
         tmpl_err.push(wrap_angle(bt_yaw - bearing).abs().to_degrees());
         covis.push(best_covis);
         glob_err.push(wrap_angle(byaw - bearing).abs().to_degrees());
@@ -209,5 +218,9 @@ fn main() -> anyhow::Result<()> {
         frac(&|i| ratio[i] <= 1.05),
         frac(&|i| ratio[i] <= 1.2)
     );
+    if let Some(p) = value("--json") {
+        std::fs::write(&p, serde_json::to_string_pretty(&rows)?)?;
+        println!("wrote {p}");
+    }
     Ok(())
 }

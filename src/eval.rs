@@ -56,6 +56,8 @@ pub struct EpisodeEval {
     /// The smallest geodesic distance to the goal over the episode, m: with `success`
     /// false and this below 1, the robot got there but never faced the goal's way.
     pub closest_m: f64,
+    /// Forward steps the simulator blocked (the robot drove into a wall or furniture).
+    pub collisions: u32,
 }
 
 /// Steps where the keypoint stop rule fired vs where the oracle said success.
@@ -237,6 +239,7 @@ fn run_share(
                     0.0
                 },
             closest_m,
+            collisions: outcome.collisions,
         });
     }
     Ok((out, counts, names.0, names.1))

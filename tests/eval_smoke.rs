@@ -65,6 +65,7 @@ fn evaluation_is_thread_independent_and_its_distances_are_consistent() {
             r.closest_m,
             ep.geodesic_m
         );
+        assert!(r.collisions <= r.steps, "{r:?}");
         if r.success {
             assert!(r.closest_m < 1.0 && r.spl > 0.0, "{r:?}");
         } else {
