@@ -1,0 +1,134 @@
+//! Research: one held-out episode, step by step. Runs `models/eval/test_episodes.json`
+//! episode `--id N` through the runtime's loop (as `kprl-eval` does: simulated clock, ANS
+//! noise, oracle arrival, `action_seed = 1`) and prints per step the pose, the geodesic
+//! distance and heading error to the goal, the match count, the template search's best
+//! window, the scan memory and the command sent. For reading why an episode failed.
+//!
+//! `cargo run --release --example episode_trace -- --id 24 [--policy builtin:scan-memory]`
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::Context as _;
+use kprl::wiring;
+use runtime::clock::SimClock;
+use runtime::config::Config;
+use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, StepRecord};
+use runtime::msg::{Action, Frame};
+use runtime::scan_memory::ScanMemory;
+use sim_backend::motion::wrap_angle;
+use sim_backend::{EpisodeSet, Scene, SimBackend, SimConfig};
+
+struct Tracer<'a> {
+    sim: &'a SimBackend,
+    memory: ScanMemory,
+}
+
+impl ArrivalCheck for Tracer<'_> {
+    fn arrived(&mut self, r: &StepRecord) -> bool {
+        self.memory.observe(&r.template);
+        let pose = self.sim.pose();
+        let goal = self.sim.episode().map(|e| e.goal);
+        let yaw_err = goal.map_or(0.0, |g| wrap_angle(pose.yaw - g.yaw).to_degrees());
+        let done = self.sim.is_success();
+        let letter = match r.chosen {
+            Some(Action::Forward) => 'F',
+            Some(Action::TurnLeft) => 'L',
+            Some(Action::TurnRight) => 'R',
+            None => '-',
+        };
+        println!(
+            "{:3} x {:5.2} y {:5.2} yaw {:6.1} | geo {:4.2} yaw_err {:6.1} | n {:2} | tmpl {:5.2} s {:4.2} off {:5.2} | turns {:2} best {:5.2} to_best {:3} fwd {} | {letter}{}",
+            r.step,
+            pose.x,
+            pose.y,
+            pose.yaw.to_degrees(),
+            self.sim.geodesic_to_goal(),
+            yaw_err,
+            r.n_match,
+            r.template.score,
+            r.template.scale,
+            r.template.offset,
+            self.memory.turns(),
+            self.memory.row()[4],
+            self.memory.turns_to_best(),
+            self.memory.forwards(),
+            if done { "  ARRIVED" } else { "" }
+        );
+        if let (Some(a), false) = (r.chosen, done) {
+            self.memory.commit(a);
+        }
+        done
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let root = kprl::xfeat_files::repo_root();
+    let args: Vec<String> = std::env::args().collect();
+    let value = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1).cloned())
+    };
+    let id: u64 = value("--id")
+        .context("--id N (an episode of models/eval/test_episodes.json) is required")?
+        .parse()?;
+    let set = EpisodeSet::load(&root.join("models/eval/test_episodes.json"))?;
+    let ep = set
+        .episodes
+        .iter()
+        .find(|e| e.id == id)
+        .with_context(|| format!("no episode {id}"))?;
+    let mut cfg = Config::default();
+    cfg.control.action_seed = 1;
+    cfg.models.policy = value("--policy").unwrap_or_else(|| "builtin:scan-memory".into());
+    let extractor = wiring::build_extractor(&cfg)?;
+    let policy = wiring::build_policy(&cfg, extractor.global_dim())?;
+    let (w, h) = extractor.input_size();
+    let clock = SimClock::new();
+    let sim = SimBackend::with_clock(
+        Scene::generate(ep.scene_seed),
+        SimConfig {
+            width: w,
+            height: h,
+            noise: true,
+            seed: 0,
+            ..SimConfig::default()
+        },
+        Arc::new(clock.clone()),
+    );
+    let mut lp = ControlLoop::new(
+        sim.camera(),
+        sim.base(),
+        clock,
+        extractor,
+        policy,
+        LoopConfig::from_config(&cfg),
+        Arc::new(AtomicBool::new(false)),
+    )?;
+    sim.set_episode(ep)?;
+    let mut goal = Frame::new(w, h);
+    sim.render_goal(&mut goal)?;
+    println!(
+        "episode {id} scene {} start ({:.2}, {:.2}, {:.0} deg) goal ({:.2}, {:.2}, {:.0} deg) geodesic {:.2} m",
+        ep.scene_seed,
+        ep.start.x,
+        ep.start.y,
+        ep.start.yaw.to_degrees(),
+        ep.goal.x,
+        ep.goal.y,
+        ep.goal.yaw.to_degrees(),
+        ep.geodesic_m
+    );
+    let mut tracer = Tracer {
+        sim: &sim,
+        memory: ScanMemory::default(),
+    };
+    lp.set_next_episode_index(ep.id);
+    let report = lp.run_episode(&goal, &mut tracer)?;
+    let out = sim.outcome()?;
+    println!(
+        "steps {} success {} collisions {} path {:.2} m",
+        report.steps, out.success, out.collisions, out.path_length
+    );
+    Ok(())
+}
