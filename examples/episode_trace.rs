@@ -5,6 +5,7 @@
 //! window, the scan memory and the command sent. For reading why an episode failed.
 //!
 //! `cargo run --release --example episode_trace -- --id 24 [--policy builtin:scan-memory]`
+use std::io::Write as _;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
@@ -21,6 +22,8 @@ use sim_backend::{EpisodeSet, Scene, SimBackend, SimConfig};
 struct Tracer<'a> {
     sim: &'a SimBackend,
     memory: ScanMemory,
+    /// stdout went away (e.g. piped into `head`): end the episode quietly.
+    closed: bool,
 }
 
 impl ArrivalCheck for Tracer<'_> {
@@ -36,7 +39,8 @@ impl ArrivalCheck for Tracer<'_> {
             Some(Action::TurnRight) => 'R',
             None => '-',
         };
-        println!(
+        let line = writeln!(
+            std::io::stdout().lock(),
             "{:3} x {:5.2} y {:5.2} yaw {:6.1} | geo {:4.2} yaw_err {:6.1} | n {:2} | tmpl {:5.2} s {:4.2} off {:5.2} | turns {:2} best {:5.2} to_best {:3} fwd {} | {letter}{}",
             r.step,
             pose.x,
@@ -54,6 +58,10 @@ impl ArrivalCheck for Tracer<'_> {
             self.memory.forwards(),
             if done { "  ARRIVED" } else { "" }
         );
+        if line.is_err() {
+            self.closed = true;
+            return true;
+        }
         if let (Some(a), false) = (r.chosen, done) {
             self.memory.commit(a);
         }
@@ -108,23 +116,17 @@ fn main() -> anyhow::Result<()> {
     sim.set_episode(ep)?;
     let mut goal = Frame::new(w, h);
     sim.render_goal(&mut goal)?;
-    println!(
-        "episode {id} scene {} start ({:.2}, {:.2}, {:.0} deg) goal ({:.2}, {:.2}, {:.0} deg) geodesic {:.2} m",
-        ep.scene_seed,
-        ep.start.x,
-        ep.start.y,
-        ep.start.yaw.to_degrees(),
-        ep.goal.x,
-        ep.goal.y,
-        ep.goal.yaw.to_degrees(),
-        ep.geodesic_m
-    );
+    println!("episode {id} (scene {}): {ep}", ep.scene_seed);
     let mut tracer = Tracer {
         sim: &sim,
         memory: ScanMemory::default(),
+        closed: false,
     };
     lp.set_next_episode_index(ep.id);
     let report = lp.run_episode(&goal, &mut tracer)?;
+    if tracer.closed {
+        return Ok(());
+    }
     let out = sim.outcome()?;
     println!(
         "steps {} success {} collisions {} path {:.2} m",

@@ -41,6 +41,23 @@ pub struct Episode {
     pub geodesic_m: f64,
 }
 
+impl std::fmt::Display for Episode {
+    /// `start (x, y, yaw deg) goal (x, y, yaw deg), geodesic d m`, for logs.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "start ({:.2}, {:.2}, {:.0} deg) goal ({:.2}, {:.2}, {:.0} deg), geodesic {:.2} m",
+            self.start.x,
+            self.start.y,
+            self.start.yaw.to_degrees(),
+            self.goal.x,
+            self.goal.y,
+            self.goal.yaw.to_degrees(),
+            self.geodesic_m
+        )
+    }
+}
+
 /// A saved set of episodes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeSet {

@@ -288,16 +288,7 @@ fn map(
     if let Some(ep) = &ep {
         m.pose(ep.start, [40, 200, 60]);
         m.pose(ep.goal, [230, 40, 40]);
-        println!(
-            "episode {index}: start ({:.2}, {:.2}, {:.0} deg) goal ({:.2}, {:.2}, {:.0} deg), geodesic {:.2} m",
-            ep.start.x,
-            ep.start.y,
-            ep.start.yaw.to_degrees(),
-            ep.goal.x,
-            ep.goal.y,
-            ep.goal.yaw.to_degrees(),
-            ep.geodesic_m
-        );
+        println!("episode {index}: {ep}");
     }
     write_png(out, m.width, m.height, png::ColorType::Rgb, &m.rgb)?;
     println!(
