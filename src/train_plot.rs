@@ -13,7 +13,33 @@ pub struct Curve {
     pub points: Vec<(f64, f64)>,
 }
 
-pub fn read_curve(csv: &Path) -> Result<Curve> {
+/// Reads one curve. `spec` is a `train.csv`, or several joined by commas: the consecutive
+/// stages of one policy (a run, then runs started from it with `kprl-train --init-from`),
+/// drawn as one line with each stage's frames after the previous stage's last, labelled
+/// `first + second + ...`.
+pub fn read_curve(spec: &Path) -> Result<Curve> {
+    let text = spec.to_string_lossy();
+    let mut curve = Curve {
+        label: String::new(),
+        points: Vec::new(),
+    };
+    let mut offset = 0.0;
+    for (i, stage) in text.split(',').enumerate() {
+        let c = read_stage(Path::new(stage))?;
+        let last = c.points.last().map_or(0.0, |p| p.0);
+        curve
+            .points
+            .extend(c.points.iter().map(|&(f, r)| (f + offset, r)));
+        offset += last;
+        if i > 0 {
+            curve.label.push_str(" + ");
+        }
+        curve.label.push_str(&c.label);
+    }
+    Ok(curve)
+}
+
+fn read_stage(csv: &Path) -> Result<Curve> {
     let text =
         std::fs::read_to_string(csv).with_context(|| format!("reading {}", csv.display()))?;
     let mut lines = text.lines();
@@ -99,4 +125,48 @@ pub fn plot_success(csvs: &[PathBuf], out: &Path) -> Result<()> {
         .map_err(|e| err(e.to_string()))?;
     root.present().map_err(|e| err(e.to_string()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn comma_joined_stages_continue_the_frame_count() {
+        let dir = std::env::temp_dir().join(format!("kprl-plot-{}", std::process::id()));
+        let (a, b) = (dir.join("first"), dir.join("second"));
+        std::fs::create_dir_all(&a).unwrap();
+        std::fs::create_dir_all(&b).unwrap();
+        let header = "update,frames,success_rate";
+        std::fs::write(
+            a.join("train.csv"),
+            format!("{header}\n1,100,0.1\n2,200,0.2\n"),
+        )
+        .unwrap();
+        std::fs::write(
+            b.join("train.csv"),
+            format!("{header}\n1,50,0.3\n2,100,0.4\n"),
+        )
+        .unwrap();
+        let spec = format!(
+            "{},{}",
+            a.join("train.csv").display(),
+            b.join("train.csv").display()
+        );
+        let c = read_curve(Path::new(&spec)).unwrap();
+        assert_eq!(c.label, "first + second");
+        assert_eq!(
+            c.points,
+            vec![(100.0, 0.1), (200.0, 0.2), (250.0, 0.3), (300.0, 0.4)]
+        );
+        let single = read_curve(&b.join("train.csv")).unwrap();
+        assert_eq!(
+            (single.label.as_str(), single.points[0]),
+            ("second", (50.0, 0.3))
+        );
+        let missing = format!("{spec},{}", dir.join("nope/train.csv").display());
+        let err = read_curve(Path::new(&missing)).err().unwrap().to_string();
+        assert!(err.contains("nope"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

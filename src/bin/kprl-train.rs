@@ -42,7 +42,9 @@ struct Cli {
 enum Cmd {
     /// Plots success rate vs training frames (the paper's Figure 3) from train.csv files.
     Plot {
-        /// One or more train.csv files (one line each, labelled by their folder name).
+        /// One or more train.csv files (one line each, labelled by their folder name). Join
+        /// a run's and its --init-from fine-tune's with a comma (A/train.csv,B/train.csv)
+        /// to draw them as one line, the second's frames after the first's.
         csv: Vec<PathBuf>,
         #[arg(long, default_value = "training_curve.png")]
         out: PathBuf,
@@ -754,9 +756,13 @@ fn export(dir: &Path) -> Result<()> {
         &std::fs::read_to_string(&st).with_context(|| format!("reading {}", st.display()))?,
     )?;
     let training = format!(
-        "kprl-train {} frames ({} imitation), seed {}, reward {:?} (w_match {}, r_success {}), {} envs, rollout {}",
+        "kprl-train {} frames ({} imitation){}, seed {}, reward {:?} (w_match {}, r_success {}), {} envs, rollout {}",
         state.frames,
         cfg.bc_frames,
+        cfg.init_from
+            .as_ref()
+            .map(|d| format!(" after --init-from {}", d.display()))
+            .unwrap_or_default(),
         cfg.seed,
         cfg.env.reward,
         cfg.env.reward_cfg.w_match,
