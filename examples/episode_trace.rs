@@ -69,17 +69,21 @@ impl ArrivalCheck for Tracer<'_> {
     }
 }
 
+/// One held-out episode, step by step (see the module docs).
+#[derive(clap::Parser)]
+struct Args {
+    /// Episode id in models/eval/test_episodes.json.
+    #[arg(long)]
+    id: u64,
+    /// `models.policy` to run (a builtin, "keypointrl" or an ONNX path).
+    #[arg(long, default_value = "builtin:scan-memory")]
+    policy: String,
+}
+
 fn main() -> anyhow::Result<()> {
+    let args = <Args as clap::Parser>::parse();
     let root = kprl::xfeat_files::repo_root();
-    let args: Vec<String> = std::env::args().collect();
-    let value = |flag: &str| {
-        args.iter()
-            .position(|a| a == flag)
-            .and_then(|i| args.get(i + 1).cloned())
-    };
-    let id: u64 = value("--id")
-        .context("--id N (an episode of models/eval/test_episodes.json) is required")?
-        .parse()?;
+    let id = args.id;
     let set = EpisodeSet::load(&root.join("models/eval/test_episodes.json"))?;
     let ep = set
         .episodes
@@ -88,7 +92,7 @@ fn main() -> anyhow::Result<()> {
         .with_context(|| format!("no episode {id}"))?;
     let mut cfg = Config::default();
     cfg.control.action_seed = 1;
-    cfg.models.policy = value("--policy").unwrap_or_else(|| "builtin:scan-memory".into());
+    cfg.models.policy = args.policy;
     let extractor = wiring::build_extractor(&cfg)?;
     let policy = wiring::build_policy(&cfg, extractor.global_dim())?;
     let (w, h) = extractor.input_size();
