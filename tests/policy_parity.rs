@@ -324,6 +324,30 @@ fn perturbed_weights_are_detected() {
     assert!(max_diff(&b, &c) > 1e-3, "a changed bias went unnoticed");
 }
 
+/// Exports `arch` with input `index` (`name`) declared as `dims`, loads it, and returns the
+/// message of the [`PolicyLoadError::Shape`] refusal naming that input.
+fn refused_with_input(
+    arch: &PolicyArch,
+    weights: &models::policy::Weights,
+    index: usize,
+    name: &'static str,
+    dims: &[usize],
+) -> String {
+    let mut m =
+        models::policy::policy_model(arch, weights, false, "bad", "test", &Default::default())
+            .unwrap();
+    m.graph.as_mut().unwrap().input[index] = models::onnx::value_info(name, dims);
+    let bad = tmp(&format!("bad_{name}.onnx"));
+    std::fs::write(&bad, models::onnx::encode(&m)).unwrap();
+    let e = OnnxPolicy::load(&bad, G).unwrap_err();
+    let msg = e.to_string();
+    assert!(
+        matches!(e, PolicyLoadError::Shape { name: n, .. } if n == name),
+        "{msg}"
+    );
+    msg
+}
+
 #[test]
 fn policy_with_the_wrong_input_size_is_refused() {
     let net = Net::new(PolicyArch::new(G, Fusion::Paper), 5).unwrap();
@@ -344,27 +368,8 @@ fn policy_with_the_wrong_input_size_is_refused() {
     assert!(e.to_string().contains("2048"), "{e}");
 
     // A file whose `matches` input is [1, 32, 8] instead of [1, 48, 8].
-    let st = tmp("sizes.safetensors");
-    let w = models::policy::read_safetensors(&st).unwrap();
-    let mut m =
-        models::policy::policy_model(&net.arch, &w, false, "bad", "test", &Default::default())
-            .unwrap();
-    let g = m.graph.as_mut().unwrap();
-    g.input[0] = models::onnx::value_info("matches", &[1, 32, 8]);
-    let bad = tmp("bad_matches.onnx");
-    std::fs::write(&bad, models::onnx::encode(&m)).unwrap();
-    let e = OnnxPolicy::load(&bad, G).unwrap_err();
-    let msg = e.to_string();
-    assert!(
-        matches!(
-            e,
-            PolicyLoadError::Shape {
-                name: "matches",
-                ..
-            }
-        ),
-        "{msg}"
-    );
+    let w = models::policy::read_safetensors(&tmp("sizes.safetensors")).unwrap();
+    let msg = refused_with_input(&net.arch, &w, 0, "matches", &[1, 32, 8]);
     assert!(msg.contains("[1, 48, 8]") && msg.contains("32"), "{msg}");
 
     // A `template` input that is neither the template row (3) nor it plus the memory (9).
@@ -375,24 +380,7 @@ fn policy_with_the_wrong_input_size_is_refused() {
     .unwrap();
     export(&tnet, "sizes-template");
     let tw = models::policy::read_safetensors(&tmp("sizes-template.safetensors")).unwrap();
-    let mut mt =
-        models::policy::policy_model(&tnet.arch, &tw, false, "bad", "test", &Default::default())
-            .unwrap();
-    mt.graph.as_mut().unwrap().input[6] = models::onnx::value_info("template", &[1, 5]);
-    let bad_t = tmp("bad_template.onnx");
-    std::fs::write(&bad_t, models::onnx::encode(&mt)).unwrap();
-    let e = OnnxPolicy::load(&bad_t, G).unwrap_err();
-    let msg = e.to_string();
-    assert!(
-        matches!(
-            e,
-            PolicyLoadError::Shape {
-                name: "template",
-                ..
-            }
-        ),
-        "{msg}"
-    );
+    let msg = refused_with_input(&tnet.arch, &tw, 6, "template", &[1, 5]);
     assert!(
         msg.contains("[1, 3] or [1, 9]") && msg.contains('5'),
         "{msg}"
