@@ -11,7 +11,7 @@
 //! starts where the goal is in view, how often does the best-scoring heading see it?
 //!
 //! `cargo run --release --example start_visibility [--colour-histogram] [--keypoints N]
-//! [--extractor FILE] [--obs-zoom Z]... [--json FILE]` (~1 min; the render size is the
+//! [--extractor FILE] [--obs-zoom Z]... [--json FILE] [--ncc]` (~1 min; the render size is the
 //! extractor's input size). `--json` writes one row per episode (id, the best heading's
 //! covisibility, the best-template heading's, that heading's error to the goal's bearing),
 //! to join with `kprl-eval --json` results: did a failed episode have the goal in view?
@@ -80,7 +80,13 @@ fn main() -> anyhow::Result<()> {
     let (wu, hu) = (w as usize, h as usize);
     let (mut goal_depth, mut depth) = (vec![0f32; wu * hu], vec![0f32; wu * hu]);
     let mut covis = Vec::new();
-    let mut template = GoalTemplate::new(w, h);
+    // `--ncc`: the template score before session 12 (plain cross-correlation).
+    let score = if args.iter().any(|a| a == "--ncc") {
+        runtime::template::TemplateScore::Ncc
+    } else {
+        runtime::template::TemplateScore::Learned
+    };
+    let mut template = GoalTemplate::with_score(w, h, score);
     // Per view: (template score, covisibility, global similarity); per episode: best-template heading's covisibility.
     let mut views: Vec<(f32, f64, f32)> = Vec::new();
     let mut tmpl_hit = Vec::new();
@@ -169,7 +175,7 @@ fn main() -> anyhow::Result<()> {
     );
     let vis: Vec<_> = tmpl_hit.iter().filter(|t| t.0 >= 0.3).collect();
     println!(
-        "template search (runtime::template, {TINY_W}x{TINY_H}, scales {SCALES:?}): of {} starts with the goal in view (>= 30 %), best-template heading sees >= 10 % of it: {:.3}, >= 30 %: {:.3}; its heading within 30 deg of the goal's direction (all starts): {:.3}",
+        "template search (runtime::template, {score:?} score, {TINY_W}x{TINY_H}, scales {SCALES:?}): of {} starts with the goal in view (>= 30 %), best-template heading sees >= 10 % of it: {:.3}, >= 30 %: {:.3}; its heading within 30 deg of the goal's direction (all starts): {:.3}",
         vis.len(),
         vis.iter().filter(|t| t.1 >= 0.1).count() as f64 / vis.len().max(1) as f64,
         vis.iter().filter(|t| t.1 >= 0.3).count() as f64 / vis.len().max(1) as f64,

@@ -130,13 +130,27 @@ pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> 
             return Err(e).with_context(|| format!("models.policy = {:?}", cfg.models.policy))
         }
     };
-    check_trained_observation(cfg, &p.trained_observation())?;
+    check_trained_observation(cfg, &p.trained_observation(), p.template_input())?;
     Ok(Box::new(p))
 }
 
 /// Refuses a policy trained on other observations than the config makes: its match rows
-/// and n_match depend on the keypoint count and the ratio test.
-pub fn check_trained_observation(cfg: &Config, trained: &TrainedObservation) -> Result<()> {
+/// and n_match depend on the keypoint count and the ratio test, and its template row (if
+/// `uses_template`) on the template score.
+pub fn check_trained_observation(
+    cfg: &Config,
+    trained: &TrainedObservation,
+    uses_template: bool,
+) -> Result<()> {
+    if uses_template && trained.template_score != cfg.control.template_score {
+        bail!(
+            "models.policy = {:?} was trained with the {:?} goal template score (metadata kprl.template_score; absent = \"ncc\", files before session 12) but control.template_score = {:?}: set control.template_score = {:?}",
+            cfg.models.policy,
+            trained.template_score.as_str(),
+            cfg.control.template_score.as_str(),
+            trained.template_score.as_str()
+        );
+    }
     if trained.keypoints as i64 != cfg.models.keypoints {
         bail!(
             "models.policy = {:?} was trained with {} keypoints per image (metadata kprl.keypoints) but models.keypoints = {}: set models.keypoints = {}",

@@ -4,12 +4,13 @@
 //!
 //! Keypoint matching recognises the goal from the start in ~0.4 % of these episodes and the
 //! global descriptor's best heading sees it in ~40 % of those where it is in view (README
-//! "Why (session 8)"); this test holds the template search to doing clearly better.
+//! "Why (session 8)"); this test holds the template search to doing clearly better, and the
+//! learned score (session 12, the default) to beating plain cross-correlation.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use runtime::template::GoalTemplate;
+use runtime::template::{GoalTemplate, TemplateScore};
 use runtime::Frame;
 use sim_backend::render::Renderer;
 use sim_backend::{EpisodeSet, Pose, Scene};
@@ -26,11 +27,15 @@ fn best_template_heading_sees_the_goal() {
     let cam = renderer.pinhole();
     let mut frame = Frame::new(w as u32, h as u32);
     let (mut goal_depth, mut depth) = (vec![0f32; w * h], vec![0f32; w * h]);
-    let mut template = GoalTemplate::new(w as u32, h as u32);
+    // [learned (the default), plain NCC]
+    let mut templates = [
+        GoalTemplate::new(w as u32, h as u32),
+        GoalTemplate::with_score(w as u32, h as u32, TemplateScore::Ncc),
+    ];
     let mut scene: Option<(u64, Arc<Scene>)> = None;
     // Starts with the goal in view; of those, best-template heading sees it; and random
     // headings that see it (chance).
-    let (mut in_view, mut hits, mut chance) = (0usize, 0usize, 0usize);
+    let (mut in_view, mut hits, mut chance) = (0usize, [0usize; 2], 0usize);
     for ep in &set.episodes {
         let sc = match &scene {
             Some((seed, sc)) if *seed == ep.scene_seed => sc.clone(),
@@ -41,8 +46,9 @@ fn best_template_heading_sees_the_goal() {
             }
         };
         renderer.render_with_depth(&sc, ep.goal, &mut frame, &mut goal_depth);
-        template.set_goal(&frame);
-        let (mut best_score, mut best_covis, mut max_covis) = (f32::NEG_INFINITY, 0.0, 0.0f64);
+        templates.iter_mut().for_each(|t| t.set_goal(&frame));
+        let (mut best_score, mut best_covis) = ([f32::NEG_INFINITY; 2], [0.0; 2]);
+        let mut max_covis = 0.0f64;
         let mut seeing = 0;
         for k in 0..36 {
             let pose = Pose::new(ep.start.x, ep.start.y, (k as f64 * 10.0).to_radians());
@@ -50,29 +56,52 @@ fn best_template_heading_sees_the_goal() {
             let covis = cam.covisible(w, h, ep.goal, &goal_depth, pose, &depth);
             max_covis = max_covis.max(covis);
             seeing += (covis >= 0.3) as usize;
-            let m = template.search(&frame);
-            assert!((-1.0001..=1.0001).contains(&m.score), "{m:?}");
-            if m.score > best_score {
-                (best_score, best_covis) = (m.score, covis);
+            for (i, t) in templates.iter_mut().enumerate() {
+                let m = t.search(&frame);
+                assert!((-1.0001..=1.0001).contains(&m.score), "{m:?}");
+                if m.score > best_score[i] {
+                    (best_score[i], best_covis[i]) = (m.score, covis);
+                }
             }
         }
         if max_covis >= 0.3 {
             in_view += 1;
-            hits += (best_covis >= 0.3) as usize;
+            for i in 0..2 {
+                hits[i] += (best_covis[i] >= 0.3) as usize;
+            }
             chance += seeing;
         }
     }
-    let rate = hits as f64 / in_view as f64;
+    let rate = hits.map(|h| h as f64 / in_view as f64);
     let chance = chance as f64 / (36 * in_view) as f64;
     println!(
-        "{} episodes, goal in view from the start in {in_view}: best template heading sees it in {rate:.3} (chance {chance:.3})",
-        set.episodes.len()
+        "{} episodes, goal in view from the start in {in_view}: best template heading sees it in {:.3} learned, {:.3} NCC (chance {chance:.3})",
+        set.episodes.len(),
+        rate[0],
+        rate[1]
     );
     assert!(in_view >= 60, "too few in-view starts ({in_view}) to judge");
-    // Measured 0.615 vs chance 0.243 (and the global descriptor's 0.404).
-    assert!(rate >= 0.5, "template recognition {rate:.3} < 0.5");
+    // Measured 0.683 learned and 0.615 NCC vs chance 0.243 (and the global descriptor's
+    // 0.404).
     assert!(
-        rate >= 2.0 * chance,
-        "{rate:.3} not twice chance {chance:.3}"
+        rate[1] >= 0.5,
+        "NCC template recognition {:.3} < 0.5",
+        rate[1]
+    );
+    assert!(
+        rate[0] >= 0.6,
+        "learned template recognition {:.3} < 0.6",
+        rate[0]
+    );
+    assert!(
+        rate[0] > rate[1],
+        "learned {:.3} not above NCC {:.3}",
+        rate[0],
+        rate[1]
+    );
+    assert!(
+        rate[1] >= 2.0 * chance,
+        "{:.3} not twice chance {chance:.3}",
+        rate[1]
     );
 }

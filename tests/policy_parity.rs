@@ -471,6 +471,7 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
         keypoints: 128,
         match_ratio: 0.9,
         colour_histogram: true,
+        template_score: runtime::template::TemplateScore::Ncc,
     };
     let m = models::policy::policy_model(&net.arch, &w, false, "k128", "test", &obs).unwrap();
     let k128 = tmp("observed_k128.onnx");
@@ -500,7 +501,46 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     let msg = refusal(&cfg);
     assert!(msg.contains("set models.colour_histogram = true"), "{msg}");
     cfg.models.colour_histogram = true;
+    // No template input: the template score does not matter (the config's is "learned").
     assert!(kprl::wiring::build_policy(&cfg, G).is_ok());
+
+    // With the template input, a file trained on the other template score is refused,
+    // naming the key to set; absent metadata (files before session 12) means "ncc".
+    let templ = Net::new(
+        PolicyArch::new(G, Fusion::Paper).with_template_input(true),
+        8,
+    )
+    .unwrap();
+    let tw = {
+        let st = tmp("observed_template.safetensors");
+        templ.save(&st).unwrap();
+        models::policy::read_safetensors(&st).unwrap()
+    };
+    let ncc = TrainedObservation {
+        template_score: runtime::template::TemplateScore::Ncc,
+        ..TrainedObservation::default()
+    };
+    let mut tm = models::policy::policy_model(&templ.arch, &tw, false, "t", "test", &ncc).unwrap();
+    let tpath = tmp("observed_template_ncc.onnx");
+    std::fs::write(&tpath, models::onnx::encode(&tm)).unwrap();
+    let mut cfg = Config::default();
+    cfg.models.policy = tpath.display().to_string();
+    let msg = refusal(&cfg);
+    assert!(
+        msg.contains("\"ncc\" goal template score")
+            && msg.contains("set control.template_score = \"ncc\""),
+        "{msg}"
+    );
+    cfg.control.template_score = runtime::template::TemplateScore::Ncc;
+    assert!(kprl::wiring::build_policy(&cfg, G).is_ok());
+    tm.metadata_props
+        .retain(|e| e.key != runtime::onnx_policy::contract::META_TEMPLATE_SCORE);
+    std::fs::write(&tpath, models::onnx::encode(&tm)).unwrap();
+    let p = OnnxPolicy::load(&tpath, G).unwrap();
+    assert_eq!(
+        p.trained_observation().template_score,
+        runtime::template::TemplateScore::Ncc
+    );
 
     // A policy whose global input is the histogram's 512 larger than the extractor's
     // descriptor: the size refusal says which key to set.

@@ -168,6 +168,11 @@ pub struct ControlConfig {
     pub action_selection: ActionSelection,
     /// Seed of `action_selection = "sample"` (episode k uses a stream derived from seed, k).
     pub action_seed: i64,
+    /// How the goal template search scores a window: `"learned"` (the default; what
+    /// policies trained since session 12 saw) or `"ncc"` (plain cross-correlation, what
+    /// older policy files saw). A policy file with the template input records its own
+    /// (`kprl.template_score`) and start-up refuses a mismatch.
+    pub template_score: crate::template::TemplateScore,
 }
 
 impl Default for RobotConfig {
@@ -236,6 +241,7 @@ impl Default for ControlConfig {
             arrival_logistic: crate::control::LogisticArrival::DEFAULT,
             action_selection: ActionSelection::Auto,
             action_seed: 0,
+            template_score: crate::template::TemplateScore::default(),
         }
     }
 }
@@ -495,6 +501,24 @@ fn range_i(p: &mut Vec<String>, key: &str, v: i64, lo: i64, hi: i64, unit: &str)
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn template_score_parses_and_defaults_to_learned() {
+        use crate::template::TemplateScore;
+        assert_eq!(
+            Config::default().control.template_score,
+            TemplateScore::Learned
+        );
+        let c = Config::from_toml_str("[control]\ntemplate_score = \"ncc\"\n", "x").unwrap();
+        assert_eq!(c.control.template_score, TemplateScore::Ncc);
+        let msg = Config::from_toml_str("[control]\ntemplate_score = \"sharp\"\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("template_score") || msg.contains("sharp"),
+            "{msg}"
+        );
+    }
+
     #[test]
     fn action_selection_parses_and_defaults_to_auto() {
         assert_eq!(

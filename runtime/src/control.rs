@@ -42,6 +42,8 @@ pub struct LoopConfig {
     pub match_ratio: f32,
     pub action_selection: ActionSelection,
     pub action_seed: u64,
+    /// How the goal template search scores windows (`control.template_score`).
+    pub template_score: crate::template::TemplateScore,
 }
 
 impl LoopConfig {
@@ -56,6 +58,7 @@ impl LoopConfig {
             match_ratio: c.match_ratio as f32,
             action_selection: c.action_selection,
             action_seed: c.action_seed as u64,
+            template_score: c.template_score,
         }
     }
 }
@@ -373,7 +376,7 @@ where
             obs: Features::boxed(w, h, d),
             goal: Features::boxed(w, h, d),
             matches: Box::default(),
-            template: GoalTemplate::new(w, h),
+            template: GoalTemplate::with_score(w, h, cfg.template_score),
             template_used: policy.uses_template(),
             memory: ScanMemory::default(),
             last: StepRecord::default(),

@@ -75,6 +75,9 @@ pub mod contract {
     /// Optional: `"true"` when the global descriptor carried the colour histogram during
     /// training (`models.colour_histogram`); absent means `"false"`.
     pub const META_COLOUR_HISTOGRAM: &str = "kprl.colour_histogram";
+    /// Optional: the goal template score during training (`control.template_score`,
+    /// `"learned"` or `"ncc"`); absent means `"ncc"` (files exported before session 12).
+    pub const META_TEMPLATE_SCORE: &str = "kprl.template_score";
 }
 
 /// How the policy's observations were made during training. The match rows and n_match
@@ -86,27 +89,36 @@ pub struct TrainedObservation {
     /// The global descriptor carried the frame's colour histogram
     /// (`models.colour_histogram`).
     pub colour_histogram: bool,
+    /// The goal template search's score (`control.template_score`); matters only to a
+    /// file with the template input.
+    pub template_score: crate::template::TemplateScore,
 }
 
 impl Default for TrainedObservation {
+    /// What the trainer observes with by default.
     fn default() -> Self {
         TrainedObservation {
             keypoints: crate::features::MAX_KEYPOINTS,
             match_ratio: crate::features::DEFAULT_RATIO,
             colour_histogram: false,
+            template_score: crate::template::TemplateScore::default(),
         }
     }
 }
 
 impl TrainedObservation {
     /// The metadata entries an exporter writes.
-    pub fn metadata(&self) -> [(&'static str, String); 3] {
+    pub fn metadata(&self) -> [(&'static str, String); 4] {
         [
             (contract::META_KEYPOINTS, self.keypoints.to_string()),
             (contract::META_MATCH_RATIO, self.match_ratio.to_string()),
             (
                 contract::META_COLOUR_HISTOGRAM,
                 self.colour_histogram.to_string(),
+            ),
+            (
+                contract::META_TEMPLATE_SCORE,
+                self.template_score.as_str().to_string(),
             ),
         ]
     }
@@ -286,6 +298,20 @@ impl OnnxPolicy {
                 }
             };
         }
+        trained.template_score = match meta(contract::META_TEMPLATE_SCORE)
+            .as_deref()
+            .map(str::trim)
+        {
+            None | Some("ncc") => crate::template::TemplateScore::Ncc,
+            Some("learned") => crate::template::TemplateScore::Learned,
+            Some(other) => {
+                return Err(PolicyLoadError::Metadata {
+                    path: p,
+                    key: contract::META_TEMPLATE_SCORE,
+                    msg: format!("{other:?}; allowed \"learned\" or \"ncc\""),
+                })
+            }
+        };
         let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
         for (index, name) in contract::INPUTS.iter().enumerate() {
             let found = inputs

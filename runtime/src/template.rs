@@ -19,11 +19,84 @@ use crate::msg::Frame;
 pub const TINY_W: usize = 8;
 /// Tiny image height in cells (keeps the 4:3 frame aspect).
 pub const TINY_H: usize = 6;
-const TINY_LEN: usize = TINY_W * TINY_H * 3;
+/// Length of a tiny image: `TINY_W * TINY_H` cells of RGB.
+pub const TINY_LEN: usize = TINY_W * TINY_H * 3;
 /// Window sizes searched, as a fraction of the frame's side (1 = the whole frame).
 pub const SCALES: [f32; 7] = [1.0, 0.8, 0.65, 0.5, 0.4, 0.33, 0.25];
 /// Horizontal window stride as a fraction of the window's width.
 const STRIDE: f32 = 1.0 / 8.0;
+
+/// How a window is compared with the goal's tiny image (`control.template_score`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TemplateScore {
+    /// A learned metric (session 12): `1 - |L (window - goal)|^2 / d_ref`, with `L`
+    /// ([`METRIC_DIM`] x [`TINY_LEN`]) and `d_ref` (the median distance of non-matching
+    /// pairs, so those score about 0 and a perfect match 1) fitted on renders of
+    /// non-test scenes, positives being the window the goal view's visible surfaces project
+    /// into (`kprl-train template-metric`, MODEL_CARD "Session 12"). Clamped to -1..=1.
+    #[default]
+    Learned,
+    /// Plain normalised cross-correlation (sessions 7-11), for comparisons.
+    Ncc,
+}
+
+impl TemplateScore {
+    /// The config / metadata spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TemplateScore::Learned => "learned",
+            TemplateScore::Ncc => "ncc",
+        }
+    }
+}
+
+/// Rows of the learned metric's projection.
+pub const METRIC_DIM: usize = 32;
+
+/// The fitted metric, little-endian: `b"KPTM"`, version, rows, cols (u32), `d_ref` (f32),
+/// then the row-major projection (f32).
+const LEARNED_METRIC: &[u8] = include_bytes!("../data/template_metric.bin");
+const METRIC_HEADER: usize = 20;
+// The embedded file has the shape the code reads (checked at compile time, so parsing
+// cannot fail at run time).
+const _: () = assert!(LEARNED_METRIC.len() == METRIC_HEADER + 4 * METRIC_DIM * TINY_LEN);
+
+/// `L` and `d_ref` of [`TemplateScore::Learned`].
+#[derive(Clone, Debug)]
+struct Metric {
+    proj: [[f32; TINY_LEN]; METRIC_DIM],
+    d_ref: f32,
+}
+
+impl Metric {
+    fn embedded() -> Box<Metric> {
+        let f = |k: usize| {
+            f32::from_le_bytes([
+                LEARNED_METRIC[k],
+                LEARNED_METRIC[k + 1],
+                LEARNED_METRIC[k + 2],
+                LEARNED_METRIC[k + 3],
+            ])
+        };
+        let mut m = Box::new(Metric {
+            proj: [[0.0; TINY_LEN]; METRIC_DIM],
+            d_ref: f(16).max(1e-6),
+        });
+        for (r, row) in m.proj.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = f(METRIC_HEADER + 4 * (r * TINY_LEN + c));
+            }
+        }
+        m
+    }
+
+    fn project(&self, v: &[f32; TINY_LEN], out: &mut [f32; METRIC_DIM]) {
+        for (o, row) in out.iter_mut().zip(&self.proj) {
+            *o = row.iter().zip(v).map(|(a, b)| a * b).sum();
+        }
+    }
+}
 
 /// The best window of one search.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -59,11 +132,21 @@ pub struct GoalTemplate {
     /// Summed-area table of the last observation, `(width+1) * (height+1) * 3`.
     sat: Vec<u32>,
     window: [f32; TINY_LEN],
+    /// `Some` for [`TemplateScore::Learned`].
+    metric: Option<Box<Metric>>,
+    /// The goal's tiny image through the metric's projection.
+    goal_proj: [f32; METRIC_DIM],
 }
 
 impl GoalTemplate {
-    /// Buffers for observations of `width` x `height` (the camera frame).
+    /// Buffers for observations of `width` x `height` (the camera frame), with the learned
+    /// score ([`TemplateScore::Learned`]).
     pub fn new(width: u32, height: u32) -> Self {
+        Self::with_score(width, height, TemplateScore::default())
+    }
+
+    /// As [`Self::new`] with the given window score.
+    pub fn with_score(width: u32, height: u32, score: TemplateScore) -> Self {
         let (w, h) = (width.max(1) as usize, height.max(1) as usize);
         GoalTemplate {
             width: w,
@@ -72,6 +155,8 @@ impl GoalTemplate {
             has_goal: false,
             sat: vec![0; (w + 1) * (h + 1) * 3],
             window: [0.0; TINY_LEN],
+            metric: (score == TemplateScore::Learned).then(Metric::embedded),
+            goal_proj: [0.0; METRIC_DIM],
         }
     }
 
@@ -96,6 +181,9 @@ impl GoalTemplate {
         }
         self.has_goal = w > 0 && h > 0;
         normalise(&mut self.goal);
+        if let Some(m) = &self.metric {
+            m.project(&self.goal, &mut self.goal_proj);
+        }
     }
 
     /// Forgets the goal (searches score 0 until the next [`Self::set_goal`]).
@@ -103,18 +191,66 @@ impl GoalTemplate {
         self.has_goal = false;
     }
 
+    /// The goal's tiny image (zero mean, unit norm; all zero before [`Self::set_goal`]).
+    pub fn goal_tiny(&self) -> &[f32; TINY_LEN] {
+        &self.goal
+    }
+
     /// Searches `obs` for the goal. A frame of another size than [`Self::new`]'s, or no
     /// goal, gives the default (score 0).
     pub fn search(&mut self, obs: &Frame) -> TemplateMatch {
-        let (w, h) = (self.width, self.height);
-        if !self.has_goal || obs.width as usize != w || obs.height as usize != h {
+        if !self.has_goal {
             return TemplateMatch::default();
         }
-        self.fill_sat(obs);
+        let (goal, goal_proj) = (self.goal, self.goal_proj);
+        // Taken out for the search so the window visitor can borrow it; put back below.
+        let metric = self.metric.take();
+        let mut proj = [0.0f32; METRIC_DIM];
         let mut best = TemplateMatch {
             score: f32::NEG_INFINITY,
             ..TemplateMatch::default()
         };
+        let searched = self.for_each_window(obs, |scale, offset, window| {
+            let score = match &metric {
+                Some(m) => {
+                    m.project(window, &mut proj);
+                    let d: f32 = proj
+                        .iter()
+                        .zip(&goal_proj)
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum();
+                    (1.0 - d / m.d_ref).clamp(-1.0, 1.0)
+                }
+                None => window.iter().zip(&goal).map(|(a, b)| a * b).sum(),
+            };
+            if score > best.score {
+                best = TemplateMatch {
+                    score,
+                    scale,
+                    offset,
+                };
+            }
+        });
+        self.metric = metric;
+        if searched {
+            best
+        } else {
+            TemplateMatch::default()
+        }
+    }
+
+    /// Calls `visit(scale, offset, tiny image)` for every window [`Self::search`] scores
+    /// (fields as in [`TemplateMatch`]); false, and no call, for a frame of another size.
+    pub fn for_each_window(
+        &mut self,
+        obs: &Frame,
+        mut visit: impl FnMut(f32, f32, &[f32; TINY_LEN]),
+    ) -> bool {
+        let (w, h) = (self.width, self.height);
+        if obs.width as usize != w || obs.height as usize != h {
+            return false;
+        }
+        self.fill_sat(obs);
         for &s in &SCALES {
             let (ww, wh) = (w as f32 * s, h as f32 * s);
             let y0 = (h as f32 - wh) / 2.0;
@@ -127,17 +263,11 @@ impl GoalTemplate {
                     slack * k as f32 / steps as f32
                 };
                 self.window_tiny(x0, y0, ww, wh);
-                let score: f32 = self.window.iter().zip(&self.goal).map(|(a, b)| a * b).sum();
-                if score > best.score {
-                    best = TemplateMatch {
-                        score,
-                        scale: s,
-                        offset: (x0 + ww / 2.0 - w as f32 / 2.0) / (w as f32 / 2.0),
-                    };
-                }
+                let offset = (x0 + ww / 2.0 - w as f32 / 2.0) / (w as f32 / 2.0);
+                visit(s, offset, &self.window);
             }
         }
-        best
+        true
     }
 
     fn fill_sat(&mut self, f: &Frame) {
@@ -232,31 +362,55 @@ mod tests {
 
     #[test]
     fn finds_the_goal_at_its_scale_and_bearing() {
-        let goal = scene(160, 120);
-        let mut t = GoalTemplate::new(160, 120);
-        assert_eq!(t.search(&goal).score, 0.0, "no goal set yet");
-        t.set_goal(&goal);
-        let same = t.search(&goal);
-        assert!(same.score > 0.99 && same.scale == 1.0, "{same:?}");
-        // Half size, centred at x = 120 (offset +0.5).
-        let far = t.search(&shrink(&goal, 0.5, 120.0));
-        assert!(far.score > 0.9, "{far:?}");
-        assert_eq!(far.scale, 0.5);
-        assert!((far.offset - 0.5).abs() < 0.1, "{far:?}");
-        // A different view scores lower.
-        let mut other = scene(160, 120);
-        other.rgb.reverse();
-        assert!(t.search(&other).score < far.score);
-        // Wrong size: no answer rather than a panic.
-        assert_eq!(t.search(&Frame::new(80, 60)), TemplateMatch::default());
-        t.clear_goal();
-        assert_eq!(t.search(&goal).score, 0.0);
+        for kind in [TemplateScore::Learned, TemplateScore::Ncc] {
+            let goal = scene(160, 120);
+            let mut t = GoalTemplate::with_score(160, 120, kind);
+            assert_eq!(t.search(&goal).score, 0.0, "no goal set yet");
+            t.set_goal(&goal);
+            let same = t.search(&goal);
+            assert!(same.score > 0.99 && same.scale == 1.0, "{kind:?} {same:?}");
+            // Half size, centred at x = 120 (offset +0.5).
+            let far = t.search(&shrink(&goal, 0.5, 120.0));
+            assert!(far.score > 0.9, "{kind:?} {far:?}");
+            assert_eq!(far.scale, 0.5, "{kind:?}");
+            assert!((far.offset - 0.5).abs() < 0.1, "{kind:?} {far:?}");
+            // A different view scores lower.
+            let mut other = scene(160, 120);
+            other.rgb.reverse();
+            assert!(t.search(&other).score < far.score, "{kind:?}");
+            // Wrong size: no answer rather than a panic.
+            assert_eq!(t.search(&Frame::new(80, 60)), TemplateMatch::default());
+            t.clear_goal();
+            assert_eq!(t.search(&goal).score, 0.0);
+        }
     }
 
     #[test]
     fn goal_of_another_size_is_accepted() {
+        for kind in [TemplateScore::Learned, TemplateScore::Ncc] {
+            let mut t = GoalTemplate::with_score(160, 120, kind);
+            t.set_goal(&scene(320, 240));
+            assert!(t.search(&scene(160, 120)).score > 0.95, "{kind:?}");
+        }
+    }
+
+    /// The embedded metric is a real fit: finite, not all zero, a positive reference
+    /// distance, and the learned score stays within -1..=1 on any window.
+    #[test]
+    fn embedded_metric_is_a_usable_fit() {
+        let m = Metric::embedded();
+        assert!(m.d_ref.is_finite() && m.d_ref > 0.0);
+        let energy: f32 = m.proj.iter().flatten().map(|v| v * v).sum();
+        assert!(energy.is_finite() && energy > 1.0, "{energy}");
         let mut t = GoalTemplate::new(160, 120);
-        t.set_goal(&scene(320, 240));
-        assert!(t.search(&scene(160, 120)).score > 0.95);
+        t.set_goal(&scene(160, 120));
+        let mut noise = Frame::new(160, 120);
+        let mut x = 12345u32;
+        for v in noise.rgb.iter_mut() {
+            x = x.wrapping_mul(1664525).wrapping_add(1013904223);
+            *v = (x >> 24) as u8;
+        }
+        let s = t.search(&noise).score;
+        assert!((-1.0..=1.0).contains(&s), "{s}");
     }
 }

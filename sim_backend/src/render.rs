@@ -72,7 +72,23 @@ impl Pinhole {
         pose: Pose,
         depth: &[f32],
     ) -> f64 {
+        self.covisible_box(w, h, goal, goal_depth, pose, depth).0
+    }
+
+    /// [`Self::covisible`] and the pixel box `[u0, v0, u1, v1]` (in the view from `pose`)
+    /// of the goal points seen there; an empty box (`u1 < u0`) when none is.
+    #[allow(clippy::too_many_arguments)]
+    pub fn covisible_box(
+        &self,
+        w: usize,
+        h: usize,
+        goal: Pose,
+        goal_depth: &[f32],
+        pose: Pose,
+        depth: &[f32],
+    ) -> (f64, [f32; 4]) {
         let (mut seen, mut all) = (0usize, 0usize);
+        let mut b = [f32::MAX, f32::MAX, f32::MIN, f32::MIN];
         for r in (2..h.saturating_sub(2)).step_by(4) {
             for c in (2..w.saturating_sub(2)).step_by(4) {
                 all += 1;
@@ -87,10 +103,12 @@ impl Pinhole {
                 // 5 % depth slack: the surface, not something in front of it.
                 if (depth[v as usize * w + u as usize] as f64) >= z * 0.95 {
                     seen += 1;
+                    let (u, v) = (u as f32, v as f32);
+                    b = [b[0].min(u), b[1].min(v), b[2].max(u), b[3].max(v)];
                 }
             }
         }
-        seen as f64 / all.max(1) as f64
+        (seen as f64 / all.max(1) as f64, b)
     }
 }
 

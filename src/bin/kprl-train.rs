@@ -57,6 +57,11 @@ enum Cmd {
     /// goals of the training scenes with the simulator's success test and fits P(arrived |
     /// n_match, cos_dist) by logistic regression; prints the `[control]` lines to use.
     Arrival(ArrivalArgs),
+    /// Fits the goal template search's learned score (a KISSME metric on tiny images,
+    /// labelled by the renderer's depth; `runtime::template::TemplateScore::Learned`) on
+    /// non-test scenes, prints its recognition on held-out ones against plain NCC and
+    /// writes the file the runtime embeds.
+    TemplateMetric(TemplateMetricArgs),
     /// Exports a checkpoint folder to policy.onnx + policy_int8.onnx.
     Export {
         /// A folder written by kprl-train (policy.safetensors + train_config.json).
@@ -289,6 +294,28 @@ struct ExtractorArgs {
 }
 
 #[derive(clap::Args)]
+struct TemplateMetricArgs {
+    /// Episodes sampled per scene.
+    #[arg(long, default_value_t = 30)]
+    episodes_per_scene: usize,
+    /// Scenes to fit on, besides the 8 training scenes: seeds 3001..=3000+N (never a test
+    /// scene's).
+    #[arg(long, default_value_t = 48)]
+    extra_scenes: u64,
+    /// Held-out scenes to report recognition on: the next N seeds after the fit's.
+    #[arg(long, default_value_t = 8)]
+    validation_scenes: u64,
+    /// Added to both pair moment matrices (regularises the inverses).
+    #[arg(long, default_value_t = 0.01)]
+    ridge: f64,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Where to write the metric.
+    #[arg(long, default_value = "runtime/data/template_metric.bin")]
+    out: PathBuf,
+}
+
+#[derive(clap::Args)]
 struct ArrivalArgs {
     /// Goals sampled per training scene.
     #[arg(long, default_value_t = 100)]
@@ -332,6 +359,7 @@ fn try_main() -> Result<()> {
         Some(Cmd::Export { dir }) => export(&dir),
         Some(Cmd::Probe(p)) => probe(p),
         Some(Cmd::Arrival(a)) => arrival(a),
+        Some(Cmd::TemplateMetric(a)) => template_metric(a),
         None => train(cli.train),
     }
 }
@@ -457,6 +485,57 @@ fn fusion_of(v: Variant) -> Fusion {
         Variant::LocalOnly => Fusion::LocalOnly,
         Variant::FixedFusion => Fusion::Fixed,
     }
+}
+
+fn template_metric(a: TemplateMetricArgs) -> Result<()> {
+    use sim_backend::scene::TEST_SCENE_SEEDS;
+    use sim_backend::train::template_metric::{collect, fit, validate};
+    if a.episodes_per_scene == 0 || !(a.ridge.is_finite() && a.ridge > 0.0) {
+        bail!("--episodes-per-scene must be >= 1 and --ridge > 0");
+    }
+    let fit_seeds: Vec<u64> = TRAIN_SCENE_SEEDS
+        .iter()
+        .copied()
+        .chain(3001..=3000 + a.extra_scenes)
+        .collect();
+    let val_seeds: Vec<u64> =
+        (3001 + a.extra_scenes..=3000 + a.extra_scenes + a.validation_scenes).collect();
+    if let Some(s) = fit_seeds
+        .iter()
+        .chain(&val_seeds)
+        .find(|s| TEST_SCENE_SEEDS.contains(s))
+    {
+        bail!("scene {s} is a test scene: lower --extra-scenes / --validation-scenes");
+    }
+    let t0 = std::time::Instant::now();
+    let pairs = collect(&fit_seeds, a.episodes_per_scene, a.seed)?;
+    let metric = fit(&pairs, a.ridge).map_err(anyhow::Error::msg)?;
+    println!(
+        "fitted on {} scenes x {} episodes: {} positive, {} negative pairs, d_ref {:.3} ({:.0} s)",
+        fit_seeds.len(),
+        a.episodes_per_scene,
+        pairs.positive.len(),
+        pairs.negative.len(),
+        metric.d_ref,
+        t0.elapsed().as_secs_f64()
+    );
+    if !val_seeds.is_empty() {
+        let (ncc, learned) = validate(&val_seeds, a.episodes_per_scene, a.seed, &metric)?;
+        println!(
+            "held-out scenes {}..={} ({} starts with the goal in view): best heading sees the goal: NCC {:.3}, learned {:.3}; per-heading AUC: NCC {:.3}, learned {:.3}",
+            val_seeds[0],
+            val_seeds[val_seeds.len() - 1],
+            learned.starts_in_view,
+            ncc.best_heading_sees,
+            learned.best_heading_sees,
+            ncc.auc,
+            learned.auc
+        );
+    }
+    std::fs::write(&a.out, metric.to_bytes())
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!("wrote {} (rebuild to embed it)", a.out.display());
+    Ok(())
 }
 
 fn arrival(a: ArrivalArgs) -> Result<()> {
@@ -782,6 +861,8 @@ fn export(dir: &Path) -> Result<()> {
             keypoints: cfg.keypoints,
             match_ratio: cfg.env.match_ratio,
             colour_histogram: cfg.colour_histogram,
+            // The training env's template search is GoalTemplate::new's: the default score.
+            template_score: runtime::template::TemplateScore::default(),
         },
     )
     .with_context(|| format!("exporting {}", dir.display()))?;

@@ -11,6 +11,7 @@ pub mod env;
 pub mod net;
 pub mod ppo;
 pub mod probe;
+pub mod template_metric;
 
 pub use env::{EnvConfig, Obs, RewardKind, Teacher, Worker};
 pub use net::{Net, SeqInput, SeqOutput};
