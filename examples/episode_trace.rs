@@ -28,7 +28,7 @@ struct Tracer<'a> {
 
 impl ArrivalCheck for Tracer<'_> {
     fn arrived(&mut self, r: &StepRecord) -> bool {
-        self.memory.observe(&r.template);
+        self.memory.observe(&r.template, r.ahead_m);
         let pose = self.sim.pose();
         let goal = self.sim.episode().map(|e| e.goal);
         let yaw_err = goal.map_or(0.0, |g| wrap_angle(pose.yaw - g.yaw).to_degrees());
@@ -41,7 +41,7 @@ impl ArrivalCheck for Tracer<'_> {
         };
         let line = writeln!(
             std::io::stdout().lock(),
-            "{:3} x {:5.2} y {:5.2} yaw {:6.1} | geo {:4.2} yaw_err {:6.1} | n {:2} | tmpl {:5.2} s {:4.2} off {:5.2} | turns {:2} best {:5.2} to_best {:3} fwd {} | {letter}{}",
+            "{:3} x {:5.2} y {:5.2} yaw {:6.1} | geo {:4.2} yaw_err {:6.1} | n {:2} | tmpl {:5.2} s {:4.2} off {:5.2} ahead {:4.2} | turns {:2} best {:5.2} to_best {:3} fwd {} | {letter}{}",
             r.step,
             pose.x,
             pose.y,
@@ -52,6 +52,7 @@ impl ArrivalCheck for Tracer<'_> {
             r.template.score,
             r.template.scale,
             r.template.offset,
+            r.ahead_m.min(9.99),
             self.memory.turns(),
             self.memory.row()[4],
             self.memory.turns_to_best(),
@@ -78,6 +79,10 @@ struct Args {
     /// `models.policy` to run (a builtin, "keypointrl" or an ONNX path).
     #[arg(long, default_value = "builtin:scan-memory")]
     policy: String,
+    /// Robot config TOML (default: the built-in defaults with `control.action_seed = 1`,
+    /// as in the evaluations).
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -90,8 +95,14 @@ fn main() -> anyhow::Result<()> {
         .iter()
         .find(|e| e.id == id)
         .with_context(|| format!("no episode {id}"))?;
-    let mut cfg = Config::default();
-    cfg.control.action_seed = 1;
+    let mut cfg = match &args.config {
+        Some(p) => Config::from_file(p)?,
+        None => {
+            let mut c = Config::default();
+            c.control.action_seed = 1;
+            c
+        }
+    };
     cfg.models.policy = args.policy;
     let extractor = wiring::build_extractor(&cfg)?;
     let policy = wiring::build_policy(&cfg, extractor.global_dim())?;
@@ -123,7 +134,7 @@ fn main() -> anyhow::Result<()> {
     println!("episode {id} (scene {}): {ep}", ep.scene_seed);
     let mut tracer = Tracer {
         sim: &sim,
-        memory: ScanMemory::default(),
+        memory: ScanMemory::new(LoopConfig::from_config(&cfg).scan_gate),
         closed: false,
     };
     lp.set_next_episode_index(ep.id);

@@ -130,18 +130,37 @@ pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> 
             return Err(e).with_context(|| format!("models.policy = {:?}", cfg.models.policy))
         }
     };
-    check_trained_observation(cfg, &p.trained_observation(), p.template_input())?;
+    check_trained_observation(
+        cfg,
+        &p.trained_observation(),
+        p.template_input(),
+        p.memory_input(),
+    )?;
     Ok(Box::new(p))
 }
 
 /// Refuses a policy trained on other observations than the config makes: its match rows
 /// and n_match depend on the keypoint count and the ratio test, and its template row (if
-/// `uses_template`) on the template score.
+/// `uses_template`) on the template score, and its memory row (if `uses_memory`) on the
+/// scan memory's free-space rules.
 pub fn check_trained_observation(
     cfg: &Config,
     trained: &TrainedObservation,
     uses_template: bool,
+    uses_memory: bool,
 ) -> Result<()> {
+    let gate = runtime::control::LoopConfig::from_config(cfg).scan_gate;
+    if uses_memory && trained.scan_gate != gate {
+        bail!(
+            "models.policy = {:?} was trained with the scan memory's free-space rules {:?} (metadata kprl.scan_gate, \"OPEN,STOP,EXTEND\"; absent = off, files before session 13) but the config gives {:?}: set control.scan_open_min_m = {}, control.scan_stop_min_m = {} and control.scan_extend_to = {}",
+            cfg.models.policy,
+            trained.scan_gate.to_meta(),
+            gate.to_meta(),
+            trained.scan_gate.open_min_m,
+            trained.scan_gate.stop_min_m,
+            trained.scan_gate.extend_to
+        );
+    }
     if uses_template && trained.template_score != cfg.control.template_score {
         bail!(
             "models.policy = {:?} was trained with the {:?} goal template score (metadata kprl.template_score; absent = \"ncc\", files before session 12) but control.template_score = {:?}: set control.template_score = {:?}",

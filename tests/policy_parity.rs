@@ -62,11 +62,14 @@ fn random_steps(seed: u64, template: bool, memory: bool) -> Vec<Step> {
             let mut step_memory = ScanMemory::default();
             if memory {
                 let r = &globals[2 * G..];
-                scan.observe(&TemplateMatch {
-                    score: r[0],
-                    scale: r[1],
-                    offset: r[2],
-                });
+                scan.observe(
+                    &TemplateMatch {
+                        score: r[0],
+                        scale: r[1],
+                        offset: r[2],
+                    },
+                    f32::INFINITY,
+                );
                 step_memory = scan;
                 globals.extend_from_slice(&scan.row());
                 // Mostly turns, so circles complete and the best heading matters.
@@ -472,6 +475,11 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
         match_ratio: 0.9,
         colour_histogram: true,
         template_score: runtime::template::TemplateScore::Ncc,
+        scan_gate: runtime::scan_memory::OpenGate {
+            open_min_m: 0.8,
+            stop_min_m: 0.0,
+            extend_to: 0,
+        },
     };
     let m = models::policy::policy_model(&net.arch, &w, false, "k128", "test", &obs).unwrap();
     let k128 = tmp("observed_k128.onnx");
@@ -541,6 +549,51 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
         p.trained_observation().template_score,
         runtime::template::TemplateScore::Ncc
     );
+
+    // With the memory input, a file trained with the scan memory's free-space rules is
+    // refused under another config, naming both keys; absent metadata means off.
+    let mem = Net::new(
+        PolicyArch::new(G, Fusion::Paper)
+            .with_template_input(true)
+            .with_memory_input(true),
+        8,
+    )
+    .unwrap();
+    let mw = {
+        let st = tmp("observed_memory.safetensors");
+        mem.save(&st).unwrap();
+        models::policy::read_safetensors(&st).unwrap()
+    };
+    let gated = TrainedObservation {
+        scan_gate: runtime::scan_memory::OpenGate {
+            open_min_m: 1.0,
+            stop_min_m: 0.3,
+            extend_to: 8,
+        },
+        ..TrainedObservation::default()
+    };
+    let mut mm = models::policy::policy_model(&mem.arch, &mw, false, "m", "test", &gated).unwrap();
+    let mpath = tmp("observed_memory_gated.onnx");
+    std::fs::write(&mpath, models::onnx::encode(&mm)).unwrap();
+    let mut cfg = Config::default();
+    cfg.models.policy = mpath.display().to_string();
+    let msg = refusal(&cfg);
+    assert!(
+        msg.contains("free-space rules \"1,0.3,8\"")
+            && msg.contains(
+                "set control.scan_open_min_m = 1, control.scan_stop_min_m = 0.3 and control.scan_extend_to = 8"
+            ),
+        "{msg}"
+    );
+    (cfg.control.scan_open_min_m, cfg.control.scan_stop_min_m) = (1.0, 0.3);
+    cfg.control.scan_extend_to = 8;
+    assert!(kprl::wiring::build_policy(&cfg, G).is_ok());
+    mm.metadata_props
+        .retain(|e| e.key != runtime::onnx_policy::contract::META_SCAN_GATE);
+    std::fs::write(&mpath, models::onnx::encode(&mm)).unwrap();
+    let p = OnnxPolicy::load(&mpath, G).unwrap();
+    assert!(!p.trained_observation().scan_gate.is_on());
+    assert!(refusal(&cfg).contains("free-space rules \"0,0,0\""));
 
     // A policy whose global input is the histogram's 512 larger than the extractor's
     // descriptor: the size refusal says which key to set.

@@ -38,6 +38,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
             template_input: false,
             memory_input: false,
             teacher: Teacher::Oracle,
+            scan_gate: Default::default(),
         },
         seed: 3,
         frames,

@@ -173,6 +173,18 @@ pub struct ControlConfig {
     /// older policy files saw). A policy file with the template input records its own
     /// (`kprl.template_score`) and start-up refuses a mismatch.
     pub template_score: crate::template::TemplateScore,
+    /// The scan memory heads for the best template view among those estimated at least
+    /// this free ahead (metres, [`crate::open_space`]); 0 = off (files before session 13).
+    /// A policy file with the memory input records its own (`kprl.scan_gate`) and
+    /// start-up refuses a mismatch.
+    pub scan_open_min_m: f64,
+    /// The scan memory ends an advance when the view ahead is estimated less free than
+    /// this (metres); 0 = off.
+    pub scan_stop_min_m: f64,
+    /// The scan memory lets an advance go on, up to this many forward steps, while the way
+    /// ahead is estimated open and the goal template scores as well as when it set out;
+    /// 0 = off ([`crate::scan_memory::OpenGate::extend_to`]).
+    pub scan_extend_to: i64,
 }
 
 impl Default for RobotConfig {
@@ -242,6 +254,9 @@ impl Default for ControlConfig {
             action_selection: ActionSelection::Auto,
             action_seed: 0,
             template_score: crate::template::TemplateScore::default(),
+            scan_open_min_m: 0.0,
+            scan_stop_min_m: 0.0,
+            scan_extend_to: 0,
         }
     }
 }
@@ -427,6 +442,27 @@ impl Config {
             "ms",
         );
         range_f(&mut p, "control.match_ratio", l.match_ratio, 0.1, 1.0, "");
+        for (key, v) in [
+            ("control.scan_open_min_m", l.scan_open_min_m),
+            ("control.scan_stop_min_m", l.scan_stop_min_m),
+        ] {
+            range_f(
+                &mut p,
+                key,
+                v,
+                0.0,
+                crate::open_space::MAX_FREE_M as f64,
+                "m",
+            );
+        }
+        range_i(
+            &mut p,
+            "control.scan_extend_to",
+            l.scan_extend_to,
+            0,
+            64,
+            "steps",
+        );
         range_i(
             &mut p,
             "control.arrival_min_matches",
@@ -515,6 +551,25 @@ mod tests {
             .to_string();
         assert!(
             msg.contains("template_score") || msg.contains("sharp"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn scan_gate_keys_parse_and_are_range_checked() {
+        let c = Config::from_toml_str(
+            "[control]\nscan_open_min_m = 1.0\nscan_stop_min_m = 0.3\n",
+            "x",
+        )
+        .unwrap();
+        let gate = crate::control::LoopConfig::from_config(&c).scan_gate;
+        assert_eq!((gate.open_min_m, gate.stop_min_m), (1.0, 0.3));
+        assert!(!crate::control::LoopConfig::default().scan_gate.is_on());
+        let msg = Config::from_toml_str("[control]\nscan_stop_min_m = -0.5\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("control.scan_stop_min_m = -0.5 is out of range"),
             "{msg}"
         );
     }

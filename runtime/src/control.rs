@@ -44,6 +44,9 @@ pub struct LoopConfig {
     pub action_seed: u64,
     /// How the goal template search scores windows (`control.template_score`).
     pub template_score: crate::template::TemplateScore,
+    /// The scan memory's free-space rules (`control.scan_open_min_m`, `scan_stop_min_m`,
+    /// `scan_extend_to`).
+    pub scan_gate: crate::scan_memory::OpenGate,
 }
 
 impl LoopConfig {
@@ -59,6 +62,11 @@ impl LoopConfig {
             action_selection: c.action_selection,
             action_seed: c.action_seed as u64,
             template_score: c.template_score,
+            scan_gate: crate::scan_memory::OpenGate {
+                open_min_m: c.scan_open_min_m as f32,
+                stop_min_m: c.scan_stop_min_m as f32,
+                extend_to: c.scan_extend_to as u32,
+            },
         }
     }
 }
@@ -133,6 +141,9 @@ pub struct StepRecord {
     /// The goal template search on this frame ([`crate::template`]); the default when the
     /// policy does not use it ([`Policy::uses_template`]).
     pub template: TemplateMatch,
+    /// Free distance ahead estimated from this frame (metres, [`crate::open_space`]);
+    /// infinite when the scan memory's gate is off.
+    pub ahead_m: f32,
     pub output: PolicyOutput,
     /// The action the loop chose from `output` (greedy or sampled, per
     /// `control.action_selection`); `None` only in records not made by the loop.
@@ -329,6 +340,8 @@ pub struct ControlLoop<C, D, K, E, P> {
     template_used: bool,
     /// Turns sent since the last forward step and the best template heading among them.
     memory: ScanMemory,
+    /// Free distance ahead of each view, for the memory's gate (estimated only when on).
+    open_space: crate::open_space::OpenSpace,
     last: StepRecord,
     /// Episodes begun so far (derives each episode's sampling stream).
     episodes_begun: u64,
@@ -378,7 +391,8 @@ where
             matches: Box::default(),
             template: GoalTemplate::with_score(w, h, cfg.template_score),
             template_used: policy.uses_template(),
-            memory: ScanMemory::default(),
+            memory: ScanMemory::new(cfg.scan_gate),
+            open_space: crate::open_space::OpenSpace::embedded(),
             last: StepRecord::default(),
             episodes_begun: 0,
             sampler: 0,
@@ -554,7 +568,12 @@ where
         } else {
             TemplateMatch::default()
         };
-        self.memory.observe(&template);
+        let ahead_m = if self.template_used && self.cfg.scan_gate.is_on() {
+            self.open_space.estimate(&self.frame)
+        } else {
+            f32::INFINITY
+        };
+        self.memory.observe(&template, ahead_m);
         let t3 = self.clock.now();
         let mut output = PolicyOutput::default();
         let input = PolicyInput {
@@ -599,6 +618,7 @@ where
             cos_dist,
             w_global,
             template,
+            ahead_m,
             output,
             chosen: Some(action),
             action: None,

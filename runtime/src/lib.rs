@@ -8,6 +8,7 @@
 //! - [`perception`] / [`policy`]: the extractor and policy interfaces the loop calls.
 //! - [`template`]: where, and how small, the goal image appears in the current view.
 //! - [`scan_memory`]: the turns commanded since the last forward step and the best heading.
+//! - [`open_space`]: the free distance ahead, estimated from the view.
 //! - [`control`]: the fixed-latency control loop.
 //! - [`config`]: the robot TOML configuration, validated.
 //! - [`stats`]: per-stage latency histograms and the run summary.
@@ -22,6 +23,7 @@ pub mod hal;
 pub mod msg;
 pub mod onnx_extractor;
 pub mod onnx_policy;
+pub mod open_space;
 pub mod perception;
 pub mod placeholder;
 pub mod policy;

@@ -78,6 +78,10 @@ pub mod contract {
     /// Optional: the goal template score during training (`control.template_score`,
     /// `"learned"` or `"ncc"`); absent means `"ncc"` (files exported before session 12).
     pub const META_TEMPLATE_SCORE: &str = "kprl.template_score";
+    /// Optional: the scan memory's free-space rules during training
+    /// (`control.scan_open_min_m`, `scan_stop_min_m`, `scan_extend_to`) as
+    /// `"OPEN,STOP,EXTEND"`; absent means off (files exported before session 13).
+    pub const META_SCAN_GATE: &str = "kprl.scan_gate";
 }
 
 /// How the policy's observations were made during training. The match rows and n_match
@@ -92,6 +96,8 @@ pub struct TrainedObservation {
     /// The goal template search's score (`control.template_score`); matters only to a
     /// file with the template input.
     pub template_score: crate::template::TemplateScore,
+    /// The scan memory's free-space rules; matters only to a file with the memory input.
+    pub scan_gate: crate::scan_memory::OpenGate,
 }
 
 impl Default for TrainedObservation {
@@ -102,13 +108,14 @@ impl Default for TrainedObservation {
             match_ratio: crate::features::DEFAULT_RATIO,
             colour_histogram: false,
             template_score: crate::template::TemplateScore::default(),
+            scan_gate: crate::scan_memory::OpenGate::default(),
         }
     }
 }
 
 impl TrainedObservation {
     /// The metadata entries an exporter writes.
-    pub fn metadata(&self) -> [(&'static str, String); 4] {
+    pub fn metadata(&self) -> [(&'static str, String); 5] {
         [
             (contract::META_KEYPOINTS, self.keypoints.to_string()),
             (contract::META_MATCH_RATIO, self.match_ratio.to_string()),
@@ -120,6 +127,7 @@ impl TrainedObservation {
                 contract::META_TEMPLATE_SCORE,
                 self.template_score.as_str().to_string(),
             ),
+            (contract::META_SCAN_GATE, self.scan_gate.to_meta()),
         ]
     }
 }
@@ -312,6 +320,15 @@ impl OnnxPolicy {
                 })
             }
         };
+        if let Some(v) = meta(contract::META_SCAN_GATE) {
+            trained.scan_gate = crate::scan_memory::OpenGate::from_meta(&v).ok_or_else(|| {
+                PolicyLoadError::Metadata {
+                    path: p.clone(),
+                    key: contract::META_SCAN_GATE,
+                    msg: format!("{v:?}; allowed \"OPEN,STOP,EXTEND\": two metre values >= 0 and a step count"),
+                }
+            })?;
+        }
         let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
         for (index, name) in contract::INPUTS.iter().enumerate() {
             let found = inputs

@@ -520,7 +520,7 @@ mod tests {
                 scale: 0.5,
                 offset: 0.0,
             };
-            memory.observe(&template);
+            memory.observe(&template, f32::INFINITY);
             let input = PolicyInput {
                 matches: &m,
                 g_obs: &[0.0, 1.0],

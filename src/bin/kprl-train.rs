@@ -62,6 +62,8 @@ enum Cmd {
     /// non-test scenes, prints its recognition on held-out ones against plain NCC and
     /// writes the file the runtime embeds.
     TemplateMetric(TemplateMetricArgs),
+    /// Fits the free-distance estimate of the scan memory's gate (`runtime::open_space`: ridge regression of ln(free distance ahead) on coarse statistics of the view's centre band, labelled by marching the agent's disk through the map) on non-test scenes, prints how well it tells open from blocked on held-out ones and writes the file the runtime embeds
+    OpenSpace(OpenSpaceArgs),
     /// Exports a checkpoint folder to policy.onnx + policy_int8.onnx.
     Export {
         /// A folder written by kprl-train (policy.safetensors + train_config.json).
@@ -147,6 +149,20 @@ struct TrainArgs {
     /// steps since the last turn); needs --template-input.
     #[arg(long, requires = "template_input")]
     memory_input: bool,
+    /// The scan memory heads for the best template view among those estimated at least
+    /// this free ahead, metres (`control.scan_open_min_m`; `runtime::open_space`); 0 = off.
+    /// The exported file records it (`kprl.scan_gate`).
+    #[arg(long, default_value_t = 0.0)]
+    scan_open_min_m: f32,
+    /// The scan memory ends an advance when the view ahead is estimated less free than
+    /// this, metres (`control.scan_stop_min_m`); 0 = off.
+    #[arg(long, default_value_t = 0.0)]
+    scan_stop_min_m: f32,
+    /// The scan memory lets an advance go on, up to this many forward steps, while the way
+    /// ahead is estimated open and the template scores as well as when it set out
+    /// (`control.scan_extend_to`); 0 = off.
+    #[arg(long, default_value_t = 0)]
+    scan_extend_to: u32,
     /// Factor on the global descriptors' input scale (sqrt(G) times this). Below 1 the
     /// global FC fits the 2G descriptor entries more slowly than the template and memory
     /// entries beside them.
@@ -316,6 +332,31 @@ struct TemplateMetricArgs {
 }
 
 #[derive(clap::Args)]
+struct OpenSpaceArgs {
+    /// Episodes sampled per scene (each gives its start and goal at 36 headings).
+    #[arg(long, default_value_t = 12)]
+    episodes_per_scene: usize,
+    /// Scenes to fit on, besides the 8 training scenes: seeds 3001..=3000+N (never a test
+    /// scene's).
+    #[arg(long, default_value_t = 48)]
+    extra_scenes: u64,
+    /// Held-out scenes to report on: the next N seeds after the fit's.
+    #[arg(long, default_value_t = 8)]
+    validation_scenes: u64,
+    /// Added to the normal equations' diagonal (not the bias's).
+    #[arg(long, default_value_t = 0.1)]
+    ridge: f64,
+    #[arg(long, default_value_t = 77)]
+    seed: u64,
+    /// "Open" in the printed quality: at least this free ahead, metres.
+    #[arg(long, default_value_t = 1.1)]
+    open_m: f32,
+    /// Where to write the model.
+    #[arg(long, default_value = "runtime/data/open_space.bin")]
+    out: PathBuf,
+}
+
+#[derive(clap::Args)]
 struct ArrivalArgs {
     /// Goals sampled per training scene.
     #[arg(long, default_value_t = 100)]
@@ -360,6 +401,7 @@ fn try_main() -> Result<()> {
         Some(Cmd::Probe(p)) => probe(p),
         Some(Cmd::Arrival(a)) => arrival(a),
         Some(Cmd::TemplateMetric(a)) => template_metric(a),
+        Some(Cmd::OpenSpace(a)) => open_space(a),
         None => train(cli.train),
     }
 }
@@ -403,6 +445,11 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
             template_input: a.template_input,
             memory_input: a.memory_input,
             teacher: a.teacher.teacher(),
+            scan_gate: runtime::scan_memory::OpenGate {
+                open_min_m: a.scan_open_min_m,
+                stop_min_m: a.scan_stop_min_m,
+                extend_to: a.scan_extend_to,
+            },
         },
         seed: a.seed,
         frames: a.frames,
@@ -488,25 +535,11 @@ fn fusion_of(v: Variant) -> Fusion {
 }
 
 fn template_metric(a: TemplateMetricArgs) -> Result<()> {
-    use sim_backend::scene::TEST_SCENE_SEEDS;
     use sim_backend::train::template_metric::{collect, fit, validate};
     if a.episodes_per_scene == 0 || !(a.ridge.is_finite() && a.ridge > 0.0) {
         bail!("--episodes-per-scene must be >= 1 and --ridge > 0");
     }
-    let fit_seeds: Vec<u64> = TRAIN_SCENE_SEEDS
-        .iter()
-        .copied()
-        .chain(3001..=3000 + a.extra_scenes)
-        .collect();
-    let val_seeds: Vec<u64> =
-        (3001 + a.extra_scenes..=3000 + a.extra_scenes + a.validation_scenes).collect();
-    if let Some(s) = fit_seeds
-        .iter()
-        .chain(&val_seeds)
-        .find(|s| TEST_SCENE_SEEDS.contains(s))
-    {
-        bail!("scene {s} is a test scene: lower --extra-scenes / --validation-scenes");
-    }
+    let (fit_seeds, val_seeds) = fit_scenes(a.extra_scenes, a.validation_scenes)?;
     let t0 = std::time::Instant::now();
     let pairs = collect(&fit_seeds, a.episodes_per_scene, a.seed)?;
     let metric = fit(&pairs, a.ridge).map_err(anyhow::Error::msg)?;
@@ -533,6 +566,66 @@ fn template_metric(a: TemplateMetricArgs) -> Result<()> {
         );
     }
     std::fs::write(&a.out, metric.to_bytes())
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!("wrote {} (rebuild to embed it)", a.out.display());
+    Ok(())
+}
+
+/// Fit and validation scenes for a fit on renders: the training scenes plus 3001.., then
+/// `validation` more; refuses any test scene.
+fn fit_scenes(extra: u64, validation: u64) -> Result<(Vec<u64>, Vec<u64>)> {
+    use sim_backend::scene::TEST_SCENE_SEEDS;
+    let fit_seeds: Vec<u64> = TRAIN_SCENE_SEEDS
+        .iter()
+        .copied()
+        .chain(3001..=3000 + extra)
+        .collect();
+    let val_seeds: Vec<u64> = (3001 + extra..=3000 + extra + validation).collect();
+    if let Some(s) = fit_seeds
+        .iter()
+        .chain(&val_seeds)
+        .find(|s| TEST_SCENE_SEEDS.contains(s))
+    {
+        bail!("scene {s} is a test scene: lower --extra-scenes / --validation-scenes");
+    }
+    Ok((fit_seeds, val_seeds))
+}
+
+fn open_space(a: OpenSpaceArgs) -> Result<()> {
+    use sim_backend::train::open_space::{collect, fit, quality};
+    if a.episodes_per_scene == 0 || !(a.ridge.is_finite() && a.ridge >= 0.0) {
+        bail!("--episodes-per-scene must be >= 1 and --ridge >= 0");
+    }
+    let (fit_seeds, val_seeds) = fit_scenes(a.extra_scenes, a.validation_scenes)?;
+    let t0 = std::time::Instant::now();
+    let views = collect(&fit_seeds, a.episodes_per_scene, a.seed)?;
+    let model = fit(&views, a.ridge).map_err(anyhow::Error::msg)?;
+    let show = |what: &str, q: sim_backend::train::open_space::OpenQuality| {
+        println!(
+            "{what}: {} views, corr(ln estimate, ln free) {:.3}, AUC(free >= {} m) {:.3}; the heading estimated freest is open in {:.3} of positions (a random heading: {:.3})",
+            q.views, q.log_corr, a.open_m, q.auc, q.top_heading_open, q.open_rate
+        )
+    };
+    show(
+        &format!(
+            "fit ({} scenes, {:.0} s)",
+            fit_seeds.len(),
+            t0.elapsed().as_secs_f64()
+        ),
+        quality(&model, &views, a.open_m),
+    );
+    if !val_seeds.is_empty() {
+        let held = collect(&val_seeds, a.episodes_per_scene, a.seed)?;
+        show(
+            &format!(
+                "held-out scenes {}..={}",
+                val_seeds[0],
+                val_seeds[val_seeds.len() - 1]
+            ),
+            quality(&model, &held, a.open_m),
+        );
+    }
+    std::fs::write(&a.out, model.to_bytes())
         .with_context(|| format!("writing {}", a.out.display()))?;
     println!("wrote {} (rebuild to embed it)", a.out.display());
     Ok(())
@@ -863,6 +956,7 @@ fn export(dir: &Path) -> Result<()> {
             colour_histogram: cfg.colour_histogram,
             // The training env's template search is GoalTemplate::new's: the default score.
             template_score: runtime::template::TemplateScore::default(),
+            scan_gate: cfg.env.scan_gate,
         },
     )
     .with_context(|| format!("exporting {}", dir.display()))?;

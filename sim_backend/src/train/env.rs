@@ -86,6 +86,10 @@ pub struct EnvConfig {
     /// Who labels [`Obs::expert`].
     #[serde(default)]
     pub teacher: Teacher,
+    /// The scan memory's free-space rules ([`runtime::scan_memory::OpenGate`]; default off,
+    /// as in every run before session 13).
+    #[serde(default)]
+    pub scan_gate: runtime::scan_memory::OpenGate,
 }
 
 /// The privileged row: goal position in the robot frame (x ahead, y left) / 5 m, sin and
@@ -166,6 +170,8 @@ pub struct Worker<E: Extractor> {
     obs_feats: Box<Features>,
     matches: MatchSet,
     code: DescriptorCode,
+    /// Free distance ahead of each view, for `cfg.scan_gate`.
+    open_space: runtime::open_space::OpenSpace,
 }
 
 impl<E: Extractor> Worker<E> {
@@ -198,6 +204,7 @@ impl<E: Extractor> Worker<E> {
             code: DescriptorCode::default_for(d),
             sim_cfg,
             extractor,
+            open_space: runtime::open_space::OpenSpace::embedded(),
         };
         for _ in 0..n_envs {
             let scene = wk.scenes[0].clone();
@@ -206,7 +213,7 @@ impl<E: Extractor> Worker<E> {
                 goal: Features::boxed(w, h, d),
                 template: GoalTemplate::new(w, h),
                 teacher: cfg.teacher.policy(),
-                memory: ScanMemory::default(),
+                memory: ScanMemory::new(cfg.scan_gate),
                 n_prev: 0,
                 d_prev: 0.0,
                 ret: 0.0,
@@ -282,7 +289,13 @@ impl<E: Extractor> Worker<E> {
         } else {
             TemplateMatch::default()
         };
-        slot.memory.observe(&template);
+        let ahead_m =
+            if self.cfg.scan_gate.is_on() && (self.cfg.template_input || slot.teacher.is_some()) {
+                self.open_space.estimate(&self.frame)
+            } else {
+                f32::INFINITY
+            };
+        slot.memory.observe(&template, ahead_m);
         if self.cfg.template_input {
             out.globals.extend_from_slice(&template.row());
         }
@@ -456,6 +469,7 @@ mod tests {
             template_input: true,
             memory_input,
             teacher,
+            scan_gate: Default::default(),
         }
     }
 
@@ -542,7 +556,7 @@ mod tests {
                 scale: t[1],
                 offset: t[2],
             };
-            memory.observe(&template);
+            memory.observe(&template, f32::INFINITY);
             assert_eq!(&t[TEMPLATE_ROW..], &memory.row()[..], "step {step}");
             circles += memory.circle_done() as u32;
             let input = PolicyInput {
