@@ -236,6 +236,11 @@ fn bench_match_policy(c: &mut Crit) {
     g.bench_function("goal_template_160x120", |bn| {
         bn.iter(|| black_box(template.search(black_box(b.lp.frame()))))
     });
+    // So does the free-space estimate of the scan memory's gate (session 13).
+    let mut open = runtime::open_space::OpenSpace::embedded();
+    g.bench_function("open_space_160x120", |bn| {
+        bn.iter(|| black_box(open.estimate(black_box(b.lp.frame()))))
+    });
     g.finish();
     let n_match = matches.n_match();
     let w_global = fusion_weight(&obs.global, &goal.global, n_match, MAX_KEYPOINTS);

@@ -1,6 +1,6 @@
 //! After warm-up, a control step allocates nothing in code we own: camera (simulator
-//! render), extractor and matching, goal template search, policy, arrival check, command and
-//! motion wait, stats.
+//! render), extractor and matching, goal template search, free-space estimate and scan
+//! memory, policy, arrival check, command and motion wait, stats.
 //!
 //! A counting global allocator (`support::alloc`) counts allocations made on this test's
 //! thread while armed.
@@ -48,7 +48,15 @@ fn control_steps_do_not_allocate_after_warm_up() {
         PatchExtractor::new(w, h),
         // A policy that reads the goal template, so the loop runs the template search too.
         ScanServoPolicy::new(ScanSignal::Template),
-        LoopConfig::default(),
+        // With the scan memory's gate on, so every step also estimates the free distance.
+        LoopConfig {
+            scan_gate: runtime::scan_memory::OpenGate {
+                open_min_m: 1.0,
+                stop_min_m: 0.3,
+                extend_to: 8,
+            },
+            ..LoopConfig::default()
+        },
         Arc::new(AtomicBool::new(false)),
     )
     .unwrap();
@@ -72,6 +80,10 @@ fn control_steps_do_not_allocate_after_warm_up() {
         }
     });
     assert_eq!(moved, 1000, "every step must have moved the base");
+    assert!(
+        lp.last_step().ahead_m.is_finite(),
+        "the free-space estimate ran"
+    );
     assert_eq!(
         n, 0,
         "{n} heap allocations in 1000 control steps after warm-up"

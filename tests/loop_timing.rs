@@ -495,19 +495,20 @@ fn the_scan_memory_counts_the_commands_sent_not_the_ones_chosen() {
         seen: Vec::new(),
     };
     // As in `overruns_are_counted_and_skipped_under_skip`: steps 0, 2, 4, ... overrun.
-    let mut lp = build(
-        &r,
-        vec![5, 30, 10, 25],
-        loop_cfg(20, OverrunPolicy::Skip, 36),
-        spy,
-    );
+    // The free-space gate off: its estimates are not in the policy's input, so the
+    // replay below could not reproduce them (scan_memory's unit tests cover the gate).
+    let cfg = LoopConfig {
+        scan_gate: runtime::scan_memory::OpenGate::default(),
+        ..loop_cfg(20, OverrunPolicy::Skip, 36)
+    };
+    let mut lp = build(&r, vec![5, 30, 10, 25], cfg, spy);
     lp.run_episode(&r.goal, &mut NeverArrive).unwrap();
     assert_eq!(lp.stats.commands, 18);
     let seen = &lp.policy().seen;
     assert_eq!(seen.len(), 36);
     let mut expected = ScanMemory::default();
     for (k, (template, memory, action)) in seen.iter().enumerate() {
-        expected.observe(template);
+        expected.observe(template, f32::INFINITY);
         assert_eq!(*memory, expected, "step {k}");
         if k % 2 == 1 {
             expected.commit(*action);

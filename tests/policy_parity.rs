@@ -566,9 +566,9 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     };
     let gated = TrainedObservation {
         scan_gate: runtime::scan_memory::OpenGate {
-            open_min_m: 1.0,
-            stop_min_m: 0.3,
-            extend_to: 8,
+            open_min_m: 0.8,
+            stop_min_m: 0.2,
+            extend_to: 6,
         },
         ..TrainedObservation::default()
     };
@@ -579,14 +579,15 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     cfg.models.policy = mpath.display().to_string();
     let msg = refusal(&cfg);
     assert!(
-        msg.contains("free-space rules \"1,0.3,8\"")
+        msg.contains("free-space rules \"0.8,0.2,6\"")
+            && msg.contains("the config gives \"1,0.3,8\"")
             && msg.contains(
-                "set control.scan_open_min_m = 1, control.scan_stop_min_m = 0.3 and control.scan_extend_to = 8"
+                "set control.scan_open_min_m = 0.8, control.scan_stop_min_m = 0.2 and control.scan_extend_to = 6"
             ),
         "{msg}"
     );
-    (cfg.control.scan_open_min_m, cfg.control.scan_stop_min_m) = (1.0, 0.3);
-    cfg.control.scan_extend_to = 8;
+    (cfg.control.scan_open_min_m, cfg.control.scan_stop_min_m) = (0.8, 0.2);
+    cfg.control.scan_extend_to = 6;
     assert!(kprl::wiring::build_policy(&cfg, G).is_ok());
     mm.metadata_props
         .retain(|e| e.key != runtime::onnx_policy::contract::META_SCAN_GATE);
@@ -633,6 +634,18 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
     let msg = OnnxPolicy::load(&path, G).unwrap_err().to_string();
     assert!(
         msg.contains("kprl.colour_histogram") && msg.contains("\"yes\""),
+        "{msg}"
+    );
+    let mut bad = m.clone();
+    for e in bad.metadata_props.iter_mut() {
+        if e.key == runtime::onnx_policy::contract::META_SCAN_GATE {
+            e.value = "wide".into();
+        }
+    }
+    std::fs::write(&path, models::onnx::encode(&bad)).unwrap();
+    let msg = OnnxPolicy::load(&path, G).unwrap_err().to_string();
+    assert!(
+        msg.contains("kprl.scan_gate") && msg.contains("\"wide\""),
         "{msg}"
     );
 }

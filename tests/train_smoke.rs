@@ -245,6 +245,8 @@ fn template_input_trains_and_exports() {
             assert!(err.contains("memory_input"), "{err}");
             cfg.env.memory_input = true;
             cfg.env.teacher = Teacher::ScanMemory;
+            // The runtime's default scan rules, so the env estimates free space each view.
+            cfg.env.scan_gate = runtime::control::LoopConfig::default().scan_gate;
         }
         let mut t = Trainer::new(cfg.clone(), scenes(), factory(), None).unwrap();
         while !t.done() {

@@ -175,6 +175,7 @@ pub struct ControlConfig {
     pub template_score: crate::template::TemplateScore,
     /// The scan memory heads for the best template view among those estimated at least
     /// this free ahead (metres, [`crate::open_space`]); 0 = off (files before session 13).
+    /// The defaults of the three `scan_*` keys are what the shipped policy was trained with.
     /// A policy file with the memory input records its own (`kprl.scan_gate`) and
     /// start-up refuses a mismatch.
     pub scan_open_min_m: f64,
@@ -254,9 +255,9 @@ impl Default for ControlConfig {
             action_selection: ActionSelection::Auto,
             action_seed: 0,
             template_score: crate::template::TemplateScore::default(),
-            scan_open_min_m: 0.0,
-            scan_stop_min_m: 0.0,
-            scan_extend_to: 0,
+            scan_open_min_m: 1.0,
+            scan_stop_min_m: 0.3,
+            scan_extend_to: 8,
         }
     }
 }
@@ -564,7 +565,9 @@ mod tests {
         .unwrap();
         let gate = crate::control::LoopConfig::from_config(&c).scan_gate;
         assert_eq!((gate.open_min_m, gate.stop_min_m), (1.0, 0.3));
-        assert!(!crate::control::LoopConfig::default().scan_gate.is_on());
+        // The default is what the shipped policy was trained with (session 13).
+        let d = crate::control::LoopConfig::default().scan_gate;
+        assert_eq!((d.open_min_m, d.stop_min_m, d.extend_to), (1.0, 0.3, 8));
         let msg = Config::from_toml_str("[control]\nscan_stop_min_m = -0.5\n", "x")
             .unwrap_err()
             .to_string();

@@ -108,7 +108,7 @@ impl Default for TrainedObservation {
             match_ratio: crate::features::DEFAULT_RATIO,
             colour_histogram: false,
             template_score: crate::template::TemplateScore::default(),
-            scan_gate: crate::scan_memory::OpenGate::default(),
+            scan_gate: crate::control::LoopConfig::default().scan_gate,
         }
     }
 }
@@ -320,15 +320,17 @@ impl OnnxPolicy {
                 })
             }
         };
-        if let Some(v) = meta(contract::META_SCAN_GATE) {
-            trained.scan_gate = crate::scan_memory::OpenGate::from_meta(&v).ok_or_else(|| {
+        // Absent: off, as every file before session 13 was trained.
+        trained.scan_gate = match meta(contract::META_SCAN_GATE) {
+            None => crate::scan_memory::OpenGate::default(),
+            Some(v) => crate::scan_memory::OpenGate::from_meta(&v).ok_or_else(|| {
                 PolicyLoadError::Metadata {
                     path: p.clone(),
                     key: contract::META_SCAN_GATE,
                     msg: format!("{v:?}; allowed \"OPEN,STOP,EXTEND\": two metre values >= 0 and a step count"),
                 }
-            })?;
-        }
+            })?,
+        };
         let inputs = model.input_outlets().map_err(tract_err)?.to_vec();
         for (index, name) in contract::INPUTS.iter().enumerate() {
             let found = inputs

@@ -19,7 +19,8 @@ pub const MEMORY_ROW: usize = 6;
 
 /// Where the scan may head and when an advance stops, from the free distance the view
 /// shows ahead ([`crate::open_space`]; `control.scan_open_min_m`, `control.scan_stop_min_m`).
-/// Zero turns a rule off; the default is both off (every policy file before session 13).
+/// Zero turns a rule off; `OpenGate::default()` is all off (every policy file before
+/// session 13; the config's defaults are on).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct OpenGate {

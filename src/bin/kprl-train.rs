@@ -151,17 +151,18 @@ struct TrainArgs {
     memory_input: bool,
     /// The scan memory heads for the best template view among those estimated at least
     /// this free ahead, metres (`control.scan_open_min_m`; `runtime::open_space`); 0 = off.
-    /// The exported file records it (`kprl.scan_gate`).
-    #[arg(long, default_value_t = 0.0)]
+    /// The exported file records it (`kprl.scan_gate`). The defaults of the three
+    /// `--scan-*` flags are the runtime's.
+    #[arg(long, default_value_t = 1.0)]
     scan_open_min_m: f32,
     /// The scan memory ends an advance when the view ahead is estimated less free than
     /// this, metres (`control.scan_stop_min_m`); 0 = off.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.3)]
     scan_stop_min_m: f32,
     /// The scan memory lets an advance go on, up to this many forward steps, while the way
     /// ahead is estimated open and the template scores as well as when it set out
     /// (`control.scan_extend_to`); 0 = off.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 8)]
     scan_extend_to: u32,
     /// Factor on the global descriptors' input scale (sqrt(G) times this). Below 1 the
     /// global FC fits the 2G descriptor entries more slowly than the template and memory

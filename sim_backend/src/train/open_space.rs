@@ -226,4 +226,16 @@ mod tests {
         assert!(q.log_corr > 0.99, "{q:?}");
         assert!(fit(&Views::default(), 1e-3).is_err());
     }
+
+    /// The embedded model (`runtime/data/open_space.bin`) on renders of held-out scenes it
+    /// was not fitted on: it ranks open views above blocked ones and its freest heading
+    /// is open far more often than a random one.
+    #[test]
+    fn embedded_model_tells_open_from_blocked_on_held_out_renders() {
+        let views = collect(&[3049, 3050, 3051], 4, 77).expect("views");
+        let q = quality(&OpenSpace::embedded(), &views, 1.1);
+        assert_eq!(q.views, 3 * 4 * 2 * HEADINGS);
+        assert!(q.auc > 0.8, "{q:?}");
+        assert!(q.top_heading_open > q.open_rate + 0.25, "{q:?}");
+    }
 }
