@@ -9,6 +9,10 @@
 //! [`crate::policy::PolicyInput::memory`]; a network through its `template` input, whose
 //! row is then [`crate::template::TemplateMatch::row`] followed by [`ScanMemory::row`].
 //!
+//! With an [`OpenGate`] (session 13) the memory also reads each view's estimated free
+//! distance ahead ([`crate::open_space`]): the heading it remembers as best is the best
+//! open one, and an advance ends at a wall or goes on while the way looks right.
+//!
 //! Plain `Copy` data: no allocation, ever.
 
 use crate::msg::Action;
@@ -17,8 +21,9 @@ use crate::template::TemplateMatch;
 /// Width of [`ScanMemory::row`].
 pub const MEMORY_ROW: usize = 6;
 
-/// Where the scan may head and when an advance stops, from the free distance the view
-/// shows ahead ([`crate::open_space`]; `control.scan_open_min_m`, `control.scan_stop_min_m`).
+/// Where the scan may head and how far an advance goes, from the free distance the view
+/// shows ahead ([`crate::open_space`]; `control.scan_open_min_m`, `scan_stop_min_m`,
+/// `scan_extend_to`).
 /// Zero turns a rule off; `OpenGate::default()` is all off (every policy file before
 /// session 13; the config's defaults are on).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -33,7 +38,6 @@ pub struct OpenGate {
     /// view ahead is estimated at least `open_min_m` free and the template scores at least
     /// what the circle's chosen view scored, less [`OpenGate::KEEP_MARGIN`]: no new circle
     /// while the way ahead still looks like the way to the goal. 0 = off.
-    #[serde(default)]
     pub extend_to: u32,
 }
 
@@ -115,6 +119,7 @@ pub struct ScanMemory {
     /// The score of the view the current advance set out for (the circle's chosen one).
     advance_score: f32,
 }
+
 impl ScanMemory {
     /// Turns that make a full circle with the simulator's (and robot's) mean 10-degree
     /// turn plus drift: the scan's calibration, as in `builtin:scan-template`.
@@ -219,8 +224,9 @@ impl ScanMemory {
         self.turns >= Self::CIRCLE_TURNS
     }
 
-    /// An advance is under way: 1 to `ADVANCE - 1` forward steps since the last turn, and
-    /// (with `gate.stop_min_m`) the view ahead is estimated free enough to go on.
+    /// An advance is under way: 1 to `ADVANCE - 1` forward steps since the last turn (up to
+    /// `gate.extend_to - 1` while the extension's conditions hold), and, with
+    /// `gate.stop_min_m`, the view ahead is estimated free enough to go on.
     pub fn advancing(&self) -> bool {
         let g = &self.gate;
         if self.forwards == 0 || (g.stop_min_m > 0.0 && self.ahead_m < g.stop_min_m) {
