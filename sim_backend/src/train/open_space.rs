@@ -161,13 +161,7 @@ pub fn quality(model: &OpenSpace, views: &Views, open_m: f32) -> OpenQuality {
             neg.push(e)
         }
     }
-    neg.sort_by(f32::total_cmp);
-    let mut wins = 0.0f64;
-    for p in &pos {
-        let below = neg.partition_point(|v| v < p);
-        let ties = neg[below..].partition_point(|v| v <= p);
-        wins += below as f64 + 0.5 * ties as f64;
-    }
+    let auc = super::rank_auc(&pos, &mut neg);
     let groups = est.len() / HEADINGS;
     let top_open = (0..groups)
         .filter(|g| {
@@ -182,7 +176,7 @@ pub fn quality(model: &OpenSpace, views: &Views, open_m: f32) -> OpenQuality {
     OpenQuality {
         views: est.len(),
         log_corr,
-        auc: wins / (pos.len() * neg.len()).max(1) as f64,
+        auc,
         open_rate: pos.len() as f64 / n,
         top_heading_open: top_open as f64 / groups.max(1) as f64,
     }

@@ -266,18 +266,10 @@ fn recognition(
             }
         }
     }
-    // AUC by ranks: P(a positive scores above a negative), ties half.
-    neg.sort_by(f32::total_cmp);
-    let mut wins = 0.0f64;
-    for p in &pos {
-        let below = neg.partition_point(|n| n < p);
-        let ties = neg[below..].partition_point(|n| n <= p);
-        wins += below as f64 + 0.5 * ties as f64;
-    }
     Recognition {
         starts_in_view: in_view,
         best_heading_sees: hits as f64 / in_view.max(1) as f64,
-        auc: wins / (pos.len() * neg.len()).max(1) as f64,
+        auc: super::rank_auc(&pos, &mut neg),
     }
 }
 
