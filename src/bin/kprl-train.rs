@@ -153,16 +153,16 @@ struct TrainArgs {
     /// this free ahead, metres (`control.scan_open_min_m`; `runtime::open_space`); 0 = off.
     /// The exported file records it (`kprl.scan_gate`). The defaults of the three
     /// `--scan-*` flags are the runtime's.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = runtime_gate().open_min_m)]
     scan_open_min_m: f32,
     /// The scan memory ends an advance when the view ahead is estimated less free than
     /// this, metres (`control.scan_stop_min_m`); 0 = off.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = runtime_gate().stop_min_m)]
     scan_stop_min_m: f32,
     /// The scan memory lets an advance go on, up to this many forward steps, while the way
     /// ahead is estimated open and the template scores as well as when it set out
     /// (`control.scan_extend_to`); 0 = off.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = runtime_gate().extend_to)]
     scan_extend_to: u32,
     /// Factor on the global descriptors' input scale (sqrt(G) times this). Below 1 the
     /// global FC fits the 2G descriptor entries more slowly than the template and memory
@@ -590,6 +590,12 @@ fn fit_scenes(extra: u64, validation: u64) -> Result<(Vec<u64>, Vec<u64>)> {
         bail!("scene {s} is a test scene: lower --extra-scenes / --validation-scenes");
     }
     Ok((fit_seeds, val_seeds))
+}
+
+/// The runtime's default scan rules: the `--scan-*` flags default to them, so a training run
+/// with no flags matches `kprl-run` with no config.
+fn runtime_gate() -> runtime::scan_memory::OpenGate {
+    runtime::control::LoopConfig::default().scan_gate
 }
 
 fn open_space(a: OpenSpaceArgs) -> Result<()> {
