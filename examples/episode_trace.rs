@@ -4,7 +4,8 @@
 //! distance and heading error to the goal, the match count, the template search's best
 //! window, the scan memory and the command sent. For reading why an episode failed.
 //!
-//! `cargo run --release --example episode_trace -- --id 24 [--policy builtin:scan-memory]`
+//! `cargo run --release --example episode_trace -- --id 24 [--policy builtin:scan-memory]
+//! [--episodes models/eval/val_episodes.json]`
 use std::io::Write as _;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -73,9 +74,12 @@ impl ArrivalCheck for Tracer<'_> {
 /// One held-out episode, step by step (see the module docs).
 #[derive(clap::Parser)]
 struct Args {
-    /// Episode id in models/eval/test_episodes.json.
+    /// Episode id in the episode file.
     #[arg(long)]
     id: u64,
+    /// Episode file (e.g. models/eval/val_episodes.json).
+    #[arg(long, default_value = "models/eval/test_episodes.json")]
+    episodes: std::path::PathBuf,
     /// `models.policy` to run (a builtin, "keypointrl" or an ONNX path).
     #[arg(long, default_value = "builtin:scan-memory")]
     policy: String,
@@ -89,7 +93,7 @@ fn main() -> anyhow::Result<()> {
     let args = <Args as clap::Parser>::parse();
     let root = kprl::xfeat_files::repo_root();
     let id = args.id;
-    let set = EpisodeSet::load(&root.join("models/eval/test_episodes.json"))?;
+    let set = EpisodeSet::load(&root.join(&args.episodes))?;
     let ep = set
         .episodes
         .iter()

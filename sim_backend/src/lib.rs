@@ -20,12 +20,12 @@ pub use backend::{SimBackend, SimCamera, SimConfig, SimDriveBase};
 pub use episode::{Episode, EpisodeOutcome, EpisodeSet, MAX_STEPS};
 pub use motion::Pose;
 pub use render::Renderer;
-pub use scene::{Scene, Split, TEST_SCENE_SEEDS, TRAIN_SCENE_SEEDS};
+pub use scene::{Scene, Split, TEST_SCENE_SEEDS, TRAIN_SCENE_SEEDS, VAL_SCENE_SEEDS};
 
 /// Errors from setup-time simulator calls (never on the per-step hot path).
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    #[error("unknown split {0:?}; expected \"train\" or \"test\"")]
+    #[error("unknown split {0:?}; expected \"train\", \"val\" or \"test\"")]
     BadSplit(String),
     #[error("episode is for scene {episode} but the simulator runs scene {scene}")]
     SceneMismatch { episode: u64, scene: u64 },

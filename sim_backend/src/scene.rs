@@ -34,6 +34,10 @@ pub const TEST_SCENE_SEEDS: [u64; 24] = [
     2001, 2002, 2003, 2004, 2005, 2006, 2007, 2008, 2009, 2010, 2011, 2012, 2013, 2014, 2015, 2016,
     2017, 2018, 2019, 2020, 2021, 2022, 2023, 2024,
 ];
+/// Seeds of the 8 validation scenes: for choosing rules and hyper-parameters without
+/// looking at the test scenes. They are the scenes the render fits (`kprl-train
+/// template-metric`, `open-space`) validate on by default, so no fit trains on them either.
+pub const VAL_SCENE_SEEDS: [u64; 8] = [3049, 3050, 3051, 3052, 3053, 3054, 3055, 3056];
 /// Seed of the small built-in scene used by `kprl-run --backend sim` ([`Scene::default_scene`]).
 pub const DEFAULT_SCENE_SEED: u64 = 0;
 
@@ -42,6 +46,8 @@ pub const DEFAULT_SCENE_SEED: u64 = 0;
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     Train,
+    /// Neither trained on nor tested on: where rules are picked ([`VAL_SCENE_SEEDS`]).
+    Val,
     Test,
 }
 
@@ -49,6 +55,7 @@ impl Split {
     pub fn seeds(self) -> &'static [u64] {
         match self {
             Split::Train => &TRAIN_SCENE_SEEDS,
+            Split::Val => &VAL_SCENE_SEEDS,
             Split::Test => &TEST_SCENE_SEEDS,
         }
     }
@@ -59,6 +66,7 @@ impl std::str::FromStr for Split {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "train" => Ok(Split::Train),
+            "val" => Ok(Split::Val),
             "test" => Ok(Split::Test),
             _ => Err(crate::SimError::BadSplit(s.to_string())),
         }
@@ -1062,10 +1070,16 @@ mod tests {
     fn split_seeds_are_disjoint() {
         for s in TRAIN_SCENE_SEEDS {
             assert!(!TEST_SCENE_SEEDS.contains(&s));
+            assert!(!VAL_SCENE_SEEDS.contains(&s));
+            assert_ne!(s, DEFAULT_SCENE_SEED);
+        }
+        for s in VAL_SCENE_SEEDS {
+            assert!(!TEST_SCENE_SEEDS.contains(&s));
             assert_ne!(s, DEFAULT_SCENE_SEED);
         }
         assert!(TEST_SCENE_SEEDS.len() >= 24);
         assert_eq!("test".parse::<Split>().unwrap(), Split::Test);
-        assert!("val".parse::<Split>().is_err());
+        assert_eq!("val".parse::<Split>().unwrap(), Split::Val);
+        assert!("valid".parse::<Split>().is_err());
     }
 }

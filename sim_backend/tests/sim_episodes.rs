@@ -231,3 +231,21 @@ fn set_episode_rejects_wrong_scene_and_bad_start() {
     ));
     assert!(matches!(sim.outcome(), Err(SimError::NoEpisode)));
 }
+
+/// The committed validation set (`models/eval/val_episodes.json`, where scan rules are
+/// picked) is exactly what `kprl-sim episodes --split val --count 160 --seed 11` writes, and
+/// lies on the val scenes only: none of them a training or test scene.
+#[test]
+fn committed_val_set_is_the_samplers_and_off_the_train_and_test_scenes() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/eval/val_episodes.json");
+    let committed = EpisodeSet::load(&path).unwrap();
+    assert_eq!(committed, sample_episodes(Split::Val, 160, 11).unwrap());
+    let scenes: std::collections::BTreeSet<u64> =
+        committed.episodes.iter().map(|e| e.scene_seed).collect();
+    assert_eq!(scenes.len(), sim_backend::VAL_SCENE_SEEDS.len());
+    for s in scenes {
+        assert!(sim_backend::VAL_SCENE_SEEDS.contains(&s));
+        assert!(!TEST_SCENE_SEEDS.contains(&s) && !TRAIN_SCENE_SEEDS.contains(&s));
+    }
+}

@@ -79,7 +79,7 @@ enum Cmd {
     },
     /// Sample an episode set for a split and write it as JSON.
     Episodes {
-        /// train or test.
+        /// train, val (scenes 3049-3056: for picking rules) or test.
         #[arg(long)]
         split: String,
         /// Number of episodes (spread round-robin over the split's scenes).

@@ -573,7 +573,7 @@ fn template_metric(a: TemplateMetricArgs) -> Result<()> {
 }
 
 /// Fit and validation scenes for a fit on renders: the training scenes plus 3001.., then
-/// `validation` more; refuses any test scene.
+/// `validation` more; refuses any test scene, and a val-split scene to fit on.
 fn fit_scenes(extra: u64, validation: u64) -> Result<(Vec<u64>, Vec<u64>)> {
     use sim_backend::scene::TEST_SCENE_SEEDS;
     let fit_seeds: Vec<u64> = TRAIN_SCENE_SEEDS
@@ -588,6 +588,15 @@ fn fit_scenes(extra: u64, validation: u64) -> Result<(Vec<u64>, Vec<u64>)> {
         .find(|s| TEST_SCENE_SEEDS.contains(s))
     {
         bail!("scene {s} is a test scene: lower --extra-scenes / --validation-scenes");
+    }
+    // The val split's scenes may validate a fit but never train one: rules are picked there.
+    if let Some(s) = fit_seeds
+        .iter()
+        .find(|s| sim_backend::VAL_SCENE_SEEDS.contains(s))
+    {
+        bail!(
+            "scene {s} is in the val split (kprl-sim episodes --split val): lower --extra-scenes"
+        );
     }
     Ok((fit_seeds, val_seeds))
 }
