@@ -211,7 +211,11 @@ impl<E: Extractor> Worker<E> {
             wk.slots.push(Slot {
                 sim: SimBackend::from_shared_scene(scene, wk.sim_cfg.clone()),
                 goal: Features::boxed(w, h, d),
-                template: GoalTemplate::new(w, h),
+                template: {
+                    let mut t = GoalTemplate::new(w, h);
+                    t.set_zoom(cfg.scan_gate.zooms());
+                    t
+                },
                 teacher: cfg.teacher.policy(),
                 memory: ScanMemory::new(cfg.scan_gate),
                 n_prev: 0,
