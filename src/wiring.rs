@@ -152,15 +152,13 @@ pub fn check_trained_observation(
     let gate = runtime::control::LoopConfig::from_config(cfg).scan_gate;
     if uses_memory && trained.scan_gate != gate {
         bail!(
-            "models.policy = {:?} was trained with the scan memory's free-space rules {:?} (metadata kprl.scan_gate, \"OPEN,STOP,EXTEND[,EXPLORE,BACKOFF]\"; absent = off, files before session 13) but the config gives {:?}: set control.scan_open_min_m = {}, control.scan_stop_min_m = {}, control.scan_extend_to = {}, control.scan_explore_below = {} and control.scan_back_off_scale = {}",
+            "models.policy = {:?} was trained with the scan memory's free-space rules {:?} (metadata kprl.scan_gate, \"OPEN,STOP,EXTEND\"; absent = off, files before session 13) but the config gives {:?}: set control.scan_open_min_m = {}, control.scan_stop_min_m = {} and control.scan_extend_to = {}",
             cfg.models.policy,
             trained.scan_gate.to_meta(),
             gate.to_meta(),
             trained.scan_gate.open_min_m,
             trained.scan_gate.stop_min_m,
-            trained.scan_gate.extend_to,
-            trained.scan_gate.explore_below,
-            trained.scan_gate.back_off_scale
+            trained.scan_gate.extend_to
         );
     }
     if uses_template && trained.template_score != cfg.control.template_score {

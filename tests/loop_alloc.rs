@@ -54,8 +54,6 @@ fn control_steps_do_not_allocate_after_warm_up() {
                 open_min_m: 1.0,
                 stop_min_m: 0.3,
                 extend_to: 8,
-                explore_below: 0.4,
-                back_off_scale: 1.0,
             },
             ..LoopConfig::default()
         },

@@ -479,8 +479,6 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
             open_min_m: 0.8,
             stop_min_m: 0.0,
             extend_to: 0,
-            explore_below: 0.0,
-            back_off_scale: 0.0,
         },
     };
     let m = models::policy::policy_model(&net.arch, &w, false, "k128", "test", &obs).unwrap();
@@ -571,8 +569,6 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
             open_min_m: 0.8,
             stop_min_m: 0.2,
             extend_to: 6,
-            explore_below: 0.0,
-            back_off_scale: 0.0,
         },
         ..TrainedObservation::default()
     };
@@ -586,7 +582,7 @@ fn trained_observation_is_recorded_and_checked_at_start_up() {
         msg.contains("free-space rules \"0.8,0.2,6\"")
             && msg.contains("the config gives \"1,0.3,8\"")
             && msg.contains(
-                "set control.scan_open_min_m = 0.8, control.scan_stop_min_m = 0.2, control.scan_extend_to = 6, control.scan_explore_below = 0 and control.scan_back_off_scale = 0"
+                "set control.scan_open_min_m = 0.8, control.scan_stop_min_m = 0.2 and control.scan_extend_to = 6"
             ),
         "{msg}"
     );

@@ -186,16 +186,6 @@ pub struct ControlConfig {
     /// ahead is estimated open and the goal template scores as well as when it set out;
     /// 0 = off ([`crate::scan_memory::OpenGate::extend_to`]).
     pub scan_extend_to: i64,
-    /// When a circle's best template score is below this (the goal was not seen), the
-    /// scan memory heads for the open view nearest to straight ahead; 0 = off
-    /// ([`crate::scan_memory::OpenGate::explore_below`]).
-    pub scan_explore_below: f64,
-    /// When a circle's chosen view is a template window at least this large (1 = the
-    /// whole view: the robot is at the goal's distance from what it shows, or nearer;
-    /// above 1 a zoom match, the view being a crop of the goal image), the scan memory
-    /// heads the opposite way; 0 = off
-    /// ([`crate::scan_memory::OpenGate::back_off_scale`]).
-    pub scan_back_off_scale: f64,
 }
 
 impl Default for RobotConfig {
@@ -268,8 +258,6 @@ impl Default for ControlConfig {
             scan_open_min_m: 1.0,
             scan_stop_min_m: 0.3,
             scan_extend_to: 8,
-            scan_explore_below: 0.0,
-            scan_back_off_scale: 0.0,
         }
     }
 }
@@ -468,22 +456,6 @@ impl Config {
                 "m",
             );
         }
-        range_f(
-            &mut p,
-            "control.scan_explore_below",
-            l.scan_explore_below,
-            0.0,
-            1.0,
-            "",
-        );
-        range_f(
-            &mut p,
-            "control.scan_back_off_scale",
-            l.scan_back_off_scale,
-            0.0,
-            2.0,
-            "",
-        );
         range_i(
             &mut p,
             "control.scan_extend_to",

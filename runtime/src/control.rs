@@ -66,8 +66,6 @@ impl LoopConfig {
                 open_min_m: c.scan_open_min_m as f32,
                 stop_min_m: c.scan_stop_min_m as f32,
                 extend_to: c.scan_extend_to as u32,
-                explore_below: c.scan_explore_below as f32,
-                back_off_scale: c.scan_back_off_scale as f32,
             },
         }
     }
@@ -391,11 +389,7 @@ where
             obs: Features::boxed(w, h, d),
             goal: Features::boxed(w, h, d),
             matches: Box::default(),
-            template: {
-                let mut t = GoalTemplate::with_score(w, h, cfg.template_score);
-                t.set_zoom(cfg.scan_gate.zooms());
-                t
-            },
+            template: GoalTemplate::with_score(w, h, cfg.template_score),
             template_used: policy.uses_template(),
             memory: ScanMemory::new(cfg.scan_gate),
             open_space: crate::open_space::OpenSpace::embedded(),

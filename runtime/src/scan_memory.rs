@@ -39,19 +39,6 @@ pub struct OpenGate {
     /// what the circle's chosen view scored, less [`OpenGate::KEEP_MARGIN`]: no new circle
     /// while the way ahead still looks like the way to the goal. 0 = off.
     pub extend_to: u32,
-    /// When the circle's chosen view scores below this (the goal was not seen), head for
-    /// the open view (at least `open_min_m` free) nearest to straight ahead of where the
-    /// circle began instead: keep exploring the way the last advance went rather than
-    /// follow a template score that is noise. 0 = off. (Session 14.)
-    pub explore_below: f32,
-    /// When the circle's chosen view is a window at least this large (a fraction of the
-    /// frame, [`crate::template::TemplateMatch::scale`]; 1 = the whole view), the robot is
-    /// at the goal's distance from what the goal image shows, or nearer: ahead of the goal,
-    /// since it is not there. Head the opposite way instead (half a circle round). 0 = off.
-    /// Above 1 the goal template search also compares the view with crops of the goal
-    /// image ([`crate::template::ZOOMS`], [`OpenGate::zooms`]), so only a view that is a
-    /// crop of the goal (nearer than the goal) backs off. (Session 14.)
-    pub back_off_scale: f32,
 }
 
 impl OpenGate {
@@ -59,30 +46,18 @@ impl OpenGate {
     /// advance.
     pub const KEEP_MARGIN: f32 = 0.05;
 
-    /// Any rule is on: the loop must estimate the free distance of every view.
+    /// Either rule is on: the loop must estimate the free distance of every view.
     pub fn is_on(&self) -> bool {
         self.open_min_m > 0.0 || self.stop_min_m > 0.0 || self.extend_to > 0
     }
 
-    /// The back-off rule needs the goal template search's zoom matches (scale above 1).
-    pub fn zooms(&self) -> bool {
-        self.back_off_scale > 1.0
-    }
-
-    /// The metadata spelling, `"OPEN,STOP,EXTEND"` or, with the session-14 rules,
-    /// `"OPEN,STOP,EXTEND,EXPLORE,BACKOFF"` (metres, metres, steps, score, scale; `"0,0,0"` =
-    /// off). The short form keeps files from before those rules byte for byte.
+    /// The metadata spelling, `"OPEN,STOP,EXTEND"` (metres, metres, steps; `"0,0,0"` =
+    /// off).
     pub fn to_meta(&self) -> String {
-        let base = format!("{},{},{}", self.open_min_m, self.stop_min_m, self.extend_to);
-        if self.explore_below > 0.0 || self.back_off_scale > 0.0 {
-            format!("{base},{},{}", self.explore_below, self.back_off_scale)
-        } else {
-            base
-        }
+        format!("{},{},{}", self.open_min_m, self.stop_min_m, self.extend_to)
     }
 
-    /// Parses [`OpenGate::to_meta`] (a missing EXTEND, EXPLORE or BACKOFF is 0); `None` for
-    /// anything else.
+    /// Parses [`OpenGate::to_meta`] (a missing EXTEND is 0); `None` for anything else.
     pub fn from_meta(s: &str) -> Option<Self> {
         let mut parts = s.split(',').map(str::trim);
         let open_min_m: f32 = parts.next()?.parse().ok()?;
@@ -91,24 +66,11 @@ impl OpenGate {
             Some(e) => e.parse().ok()?,
             None => 0,
         };
-        let mut optional = || -> Option<f32> {
-            match parts.next() {
-                Some(e) => e.parse().ok(),
-                None => Some(0.0),
-            }
-        };
-        let explore_below = optional()?;
-        let back_off_scale = optional()?;
         let ok = |v: f32| v.is_finite() && v >= 0.0;
-        let all_ok = [open_min_m, stop_min_m, explore_below, back_off_scale]
-            .into_iter()
-            .all(ok);
-        (parts.next().is_none() && all_ok).then_some(OpenGate {
+        (parts.next().is_none() && ok(open_min_m) && ok(stop_min_m)).then_some(OpenGate {
             open_min_m,
             stop_min_m,
             extend_to,
-            explore_below,
-            back_off_scale,
         })
     }
 }
@@ -120,18 +82,15 @@ struct Best {
     seen: bool,
     score: f32,
     heading: i32,
-    /// The best window's scale.
-    scale: f32,
 }
 
 impl Best {
-    fn offer(&mut self, template: &TemplateMatch, heading: i32) {
-        if !self.seen || template.score > self.score {
+    fn offer(&mut self, score: f32, heading: i32) {
+        if !self.seen || score > self.score {
             *self = Best {
                 seen: true,
-                score: template.score,
+                score,
                 heading,
-                scale: template.scale,
             };
         }
     }
@@ -152,8 +111,6 @@ pub struct ScanMemory {
     best: Best,
     /// The same among views estimated at least `gate.open_min_m` free ahead.
     best_open: Best,
-    /// Of those open views, the one nearest to straight ahead (`gate.explore_below`).
-    nearest_open: Best,
     /// The free distance estimated for the latest view (metres; infinite when not
     /// estimated).
     ahead_m: f32,
@@ -206,31 +163,9 @@ impl ScanMemory {
         let bearing_turns =
             (template.offset.clamp(-1.0, 1.0).atan().to_degrees() / Self::DEG_PER_TURN).round();
         let heading = self.rotation - bearing_turns as i32;
-        self.best.offer(template, heading);
+        self.best.offer(template.score, heading);
         if self.gate.open_min_m > 0.0 && ahead_m >= self.gate.open_min_m {
-            self.best_open.offer(template, heading);
-            // The view itself (no bearing): where a step forward would go. The first seen
-            // wins a tie, so straight ahead, then left, then right.
-            let off = |h: i32| Self::shorter_way(h).abs();
-            if !self.nearest_open.seen || off(self.rotation) < off(self.nearest_open.heading) {
-                self.nearest_open = Best {
-                    seen: true,
-                    score: template.score,
-                    heading: self.rotation,
-                    scale: template.scale,
-                };
-            }
-        }
-    }
-
-    /// A rotation (in turns) as the shorter way round, within half a circle.
-    fn shorter_way(turns: i32) -> i32 {
-        let circle = Self::CIRCLE_TURNS as i32;
-        let d = turns.rem_euclid(circle);
-        if d > circle / 2 {
-            d - circle
-        } else {
-            d
+            self.best_open.offer(template.score, heading);
         }
     }
 
@@ -265,27 +200,13 @@ impl ScanMemory {
         }
     }
 
-    /// The circle's view the scan heads for: the best open one if the gate found any; with
-    /// the explore rule, when that scores below `gate.explore_below`, the open one nearest
-    /// to straight ahead; with the back-off rule, when the goal fills the chosen view,
-    /// the opposite way.
+    /// The circle's view the scan heads for: the best open one if the gate found any.
     fn chosen(&self) -> Best {
-        let g = &self.gate;
-        let best = if self.best_open.seen {
+        if self.best_open.seen {
             self.best_open
         } else {
             self.best
-        };
-        if g.explore_below > 0.0 && self.nearest_open.seen && best.score < g.explore_below {
-            return self.nearest_open;
         }
-        if g.back_off_scale > 0.0 && best.seen && best.scale >= g.back_off_scale {
-            return Best {
-                heading: best.heading + Self::CIRCLE_TURNS as i32 / 2,
-                ..best
-            };
-        }
-        best
     }
 
     /// Turn commands since the last forward step.
@@ -324,7 +245,13 @@ impl ScanMemory {
         if !best.seen {
             return 0;
         }
-        Self::shorter_way(best.heading - self.rotation)
+        let circle = Self::CIRCLE_TURNS as i32;
+        let d = (best.heading - self.rotation).rem_euclid(circle);
+        if d > circle / 2 {
+            d - circle
+        } else {
+            d
+        }
     }
 
     /// What a policy network sees, each within -1..=1: `[circle done (0 or 1), turns /
@@ -436,8 +363,6 @@ mod tests {
             open_min_m: 1.0,
             stop_min_m: 0.3,
             extend_to: 0,
-            explore_below: 0.0,
-            back_off_scale: 0.0,
         };
         let mut m = ScanMemory::new(gate);
         for turn in 0..ScanMemory::CIRCLE_TURNS {
@@ -474,8 +399,7 @@ mod tests {
         assert_eq!(OpenGate::from_meta(&gate.to_meta()), Some(gate));
         assert_eq!(OpenGate::from_meta("0,0"), Some(OpenGate::default()));
         assert_eq!(OpenGate::from_meta("0,0,0"), Some(OpenGate::default()));
-        assert_eq!(OpenGate::from_meta("0,0,0,0,1,1"), None);
-        assert_eq!(OpenGate::from_meta("0,0,0,-1"), None);
+        assert_eq!(OpenGate::from_meta("0,0,0,1"), None);
         assert_eq!(OpenGate::from_meta("1.0"), None);
         assert_eq!(OpenGate::from_meta("-1,0"), None);
     }
@@ -489,8 +413,6 @@ mod tests {
             open_min_m: 1.0,
             stop_min_m: 0.3,
             extend_to: 6,
-            explore_below: 0.0,
-            back_off_scale: 0.0,
         };
         let mut m = ScanMemory::new(gate);
         for turn in 0..ScanMemory::CIRCLE_TURNS {
@@ -518,86 +440,5 @@ mod tests {
                 assert!(!m2.advancing(), "score dropped after the usual advance");
             }
         }
-    }
-
-    /// With `explore_below`, a circle whose best open view scores below it heads for the
-    /// open view nearest to straight ahead; one that saw the goal (a score above it) heads
-    /// for the goal as before. The metadata keeps the short form when the rule is off.
-    #[test]
-    fn a_circle_that_did_not_see_the_goal_keeps_exploring_ahead() {
-        let gate = OpenGate {
-            open_min_m: 1.0,
-            stop_min_m: 0.3,
-            extend_to: 8,
-            explore_below: 0.4,
-            back_off_scale: 0.0,
-        };
-        let circle = |best_score: f32| {
-            let mut m = ScanMemory::new(gate);
-            for turn in 0..ScanMemory::CIRCLE_TURNS {
-                let (score, ahead) = match turn {
-                    0..=2 => (0.1, 0.5), // a wall ahead
-                    29 => (0.2, 1.5),    // open, 2 turns right of ahead
-                    12 => (best_score, 3.0),
-                    _ => (0.1, 0.5),
-                };
-                m.observe(&seen(score, 0.0), ahead);
-                m.commit(Action::TurnLeft);
-            }
-            m
-        };
-        // 31 turns left is back at the start: the view 2 right is 2 turns right; 12 is
-        // 12 left.
-        assert_eq!(
-            circle(0.3).turns_to_best(),
-            -2,
-            "goal not seen: explore ahead"
-        );
-        assert!((circle(0.3).row()[4] - 0.2).abs() < 1e-6);
-        assert_eq!(circle(0.6).turns_to_best(), 12, "goal seen: head for it");
-        assert_eq!(OpenGate::from_meta(&gate.to_meta()), Some(gate));
-        assert_eq!(gate.to_meta(), "1,0.3,8,0.4,0");
-        let off = OpenGate {
-            explore_below: 0.0,
-            ..gate
-        };
-        assert_eq!(
-            off.to_meta(),
-            "1,0.3,8",
-            "files before the rule keep their metadata"
-        );
-        assert_eq!(circle(0.3).turns_to_best(), -2);
-    }
-
-    /// With `back_off_scale`, a circle whose chosen view is a zoom match (nearer than the
-    /// goal) heads half a circle the other way; a farther view is headed for as before.
-    #[test]
-    fn a_view_nearer_than_the_goal_backs_off() {
-        let gate = OpenGate {
-            back_off_scale: 1.25,
-            ..OpenGate::default()
-        };
-        assert!(gate.zooms());
-        let circle = |scale: f32| {
-            let mut m = ScanMemory::new(gate);
-            for turn in 0..ScanMemory::CIRCLE_TURNS {
-                let score = if turn == 3 { 0.9 } else { 0.1 };
-                m.observe(
-                    &TemplateMatch {
-                        score,
-                        scale,
-                        offset: 0.0,
-                    },
-                    f32::INFINITY,
-                );
-                m.commit(Action::TurnLeft);
-            }
-            m
-        };
-        assert_eq!(circle(0.8).turns_to_best(), 3);
-        // 3 + 15 = 18 turns left of the start, 13 right the shorter way.
-        assert_eq!(circle(1.54).turns_to_best(), -13);
-        assert_eq!(OpenGate::from_meta(&gate.to_meta()), Some(gate));
-        assert_eq!(gate.to_meta(), "0,0,0,0,1.25");
     }
 }

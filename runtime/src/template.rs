@@ -23,14 +23,6 @@ pub const TINY_H: usize = 6;
 pub const TINY_LEN: usize = TINY_W * TINY_H * 3;
 /// Window sizes searched, as a fraction of the frame's side (1 = the whole frame).
 pub const SCALES: [f32; 7] = [1.0, 0.8, 0.65, 0.5, 0.4, 0.33, 0.25];
-/// Crops of the goal image the whole view is compared with when zoom is on
-/// ([`GoalTemplate::set_zoom`]): the robot nearer than the goal to what the goal image
-/// shows sees a crop of it. A match at crop size `s` reports [`TemplateMatch::scale`]
-/// `1 / s` (above 1).
-pub const ZOOMS: [f32; 3] = [0.8, 0.65, 0.5];
-/// Horizontal positions of each zoom crop: left edge, centre, right edge of the goal image.
-const ZOOM_POSITIONS: usize = 3;
-const N_CROPS: usize = ZOOMS.len() * ZOOM_POSITIONS;
 /// Horizontal window stride as a fraction of the window's width.
 const STRIDE: f32 = 1.0 / 8.0;
 
@@ -113,8 +105,6 @@ pub struct TemplateMatch {
     /// a flat image).
     pub score: f32,
     /// The window's size as a fraction of the frame's (the goal looks this much smaller).
-    /// Above 1 for a zoom match: the view is a crop of the goal image `1 / scale` its size
-    /// (the goal's surfaces look larger: the robot is nearer to them than the goal is).
     pub scale: f32,
     /// The window centre's horizontal offset from the image centre, in half-widths (-1 =
     /// left edge, +1 = right edge): the goal's bearing is about `atan(offset)` for a 90
@@ -146,11 +136,6 @@ pub struct GoalTemplate {
     metric: Option<Box<Metric>>,
     /// The goal's tiny image through the metric's projection.
     goal_proj: [f32; METRIC_DIM],
-    /// Compare the whole view with crops of the goal too ([`ZOOMS`]).
-    zoom: bool,
-    /// The goal's crops as tiny images (NCC) or through the metric's projection (learned,
-    /// first [`METRIC_DIM`] entries), with the match each reports.
-    crops: [([f32; TINY_LEN], TemplateMatch); N_CROPS],
 }
 
 impl GoalTemplate {
@@ -172,15 +157,7 @@ impl GoalTemplate {
             window: [0.0; TINY_LEN],
             metric: (score == TemplateScore::Learned).then(Metric::embedded),
             goal_proj: [0.0; METRIC_DIM],
-            zoom: false,
-            crops: [([0.0; TINY_LEN], TemplateMatch::default()); N_CROPS],
         }
-    }
-
-    /// Also compare the whole view with crops of the goal image ([`ZOOMS`]; off by
-    /// default). Takes effect at the next [`Self::set_goal`].
-    pub fn set_zoom(&mut self, on: bool) {
-        self.zoom = on;
     }
 
     /// Sets the goal from its image (any size: the tiny image is taken from block sums).
@@ -206,28 +183,6 @@ impl GoalTemplate {
         normalise(&mut self.goal);
         if let Some(m) = &self.metric {
             m.project(&self.goal, &mut self.goal_proj);
-        }
-        if self.zoom && self.has_goal {
-            for (k, (tiny, reports)) in self.crops.iter_mut().enumerate() {
-                let s = ZOOMS[k / ZOOM_POSITIONS];
-                let (cw, ch) = (w as f32 * s, h as f32 * s);
-                let x0 =
-                    (w as f32 - cw) * (k % ZOOM_POSITIONS) as f32 / (ZOOM_POSITIONS - 1) as f32;
-                crop_tiny(goal, x0, (h as f32 - ch) / 2.0, cw, ch, tiny);
-                if let Some(m) = &self.metric {
-                    let mut p = [0.0; METRIC_DIM];
-                    m.project(tiny, &mut p);
-                    tiny[..METRIC_DIM].copy_from_slice(&p);
-                }
-                // The crop's centre, in the goal's half-widths; the goal's centre is the
-                // other way from the view's, and the view's half-width is `s` of the goal's.
-                let c = (x0 + cw / 2.0 - w as f32 / 2.0) / (w as f32 / 2.0);
-                *reports = TemplateMatch {
-                    score: 0.0,
-                    scale: 1.0 / s,
-                    offset: (-c / s).clamp(-1.0, 1.0),
-                };
-            }
         }
     }
 
@@ -255,22 +210,19 @@ impl GoalTemplate {
             score: f32::NEG_INFINITY,
             ..TemplateMatch::default()
         };
-        // The whole view (the first window), kept for the zoom crops.
-        let mut whole = [0.0f32; TINY_LEN];
         let searched = self.for_each_window(obs, |scale, offset, window| {
             let score = match &metric {
                 Some(m) => {
                     m.project(window, &mut proj);
-                    learned_score(m, &proj, &goal_proj)
+                    let d: f32 = proj
+                        .iter()
+                        .zip(&goal_proj)
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum();
+                    (1.0 - d / m.d_ref).clamp(-1.0, 1.0)
                 }
-                None => dot(window, &goal),
+                None => window.iter().zip(&goal).map(|(a, b)| a * b).sum(),
             };
-            if scale == 1.0 {
-                match &metric {
-                    Some(_) => whole[..METRIC_DIM].copy_from_slice(&proj),
-                    None => whole = *window,
-                }
-            }
             if score > best.score {
                 best = TemplateMatch {
                     score,
@@ -279,17 +231,6 @@ impl GoalTemplate {
                 };
             }
         });
-        if searched && self.zoom {
-            for (crop, reports) in &self.crops {
-                let score = match &metric {
-                    Some(m) => learned_score(m, &whole[..METRIC_DIM], &crop[..METRIC_DIM]),
-                    None => dot(&whole, crop),
-                };
-                if score > best.score {
-                    best = TemplateMatch { score, ..*reports };
-                }
-            }
-        }
         self.metric = metric;
         if searched {
             best
@@ -369,45 +310,6 @@ impl GoalTemplate {
     }
 }
 
-/// `1 - |a - b|^2 / d_ref`, clamped to -1..=1: [`TemplateScore::Learned`] on projections.
-fn learned_score(m: &Metric, a: &[f32], b: &[f32]) -> f32 {
-    let d: f32 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
-    (1.0 - d / m.d_ref).clamp(-1.0, 1.0)
-}
-
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
-/// The tiny image (normalised) of the crop `[x0, x0+cw) x [y0, y0+ch)` of `f`, from pixel
-/// sums (once per goal, so no summed-area table).
-fn crop_tiny(f: &Frame, x0: f32, y0: f32, cw: f32, ch: f32, out: &mut [f32; TINY_LEN]) {
-    let (w, h) = (f.width as usize, f.height as usize);
-    let mut sums = [0u32; TINY_LEN];
-    let mut counts = [0u32; TINY_W * TINY_H];
-    let (xa, ya) = (x0.round() as usize, y0.round() as usize);
-    let (xb, yb) = (
-        ((x0 + cw).round() as usize).min(w),
-        ((y0 + ch).round() as usize).min(h),
-    );
-    let (nw, nh) = ((xb - xa).max(1), (yb - ya).max(1));
-    for y in ya..yb {
-        let cy = (y - ya) * TINY_H / nh;
-        for x in xa..xb {
-            let cell = cy * TINY_W + (x - xa) * TINY_W / nw;
-            counts[cell] += 1;
-            let p = (y * w + x) * 3;
-            for c in 0..3 {
-                sums[cell * 3 + c] += f.rgb[p + c] as u32;
-            }
-        }
-    }
-    for (i, v) in out.iter_mut().enumerate() {
-        *v = sums[i] as f32 / counts[i / 3].max(1) as f32;
-    }
-    normalise(out);
-}
-
 /// Zero mean, unit norm (a flat image stays ~0 rather than dividing by 0).
 fn normalise(v: &mut [f32]) {
     let mean = v.iter().sum::<f32>() / v.len() as f32;
@@ -480,35 +382,6 @@ mod tests {
             assert_eq!(t.search(&Frame::new(80, 60)), TemplateMatch::default());
             t.clear_goal();
             assert_eq!(t.search(&goal).score, 0.0);
-        }
-    }
-
-    /// With zoom on, a view that is the goal magnified (the robot nearer than the goal)
-    /// matches a crop of the goal and says so with a scale above 1; off, it cannot.
-    #[test]
-    fn zoom_finds_a_view_nearer_than_the_goal() {
-        for kind in [TemplateScore::Learned, TemplateScore::Ncc] {
-            let goal = scene(160, 120);
-            let near = shrink(&goal, 1.0 / 0.65, 80.0);
-            let mut t = GoalTemplate::with_score(160, 120, kind);
-            t.set_goal(&goal);
-            let plain = t.search(&near);
-            assert!(plain.scale <= 1.0, "{kind:?} {plain:?}");
-            t.set_zoom(true);
-            t.set_goal(&goal);
-            let zoomed = t.search(&near);
-            assert!(
-                (zoomed.scale - 1.0 / 0.65).abs() < 1e-4,
-                "{kind:?} {zoomed:?}"
-            );
-            assert!(
-                zoomed.score > plain.score && zoomed.score > 0.9,
-                "{kind:?} {zoomed:?}"
-            );
-            assert!(zoomed.offset.abs() < 1e-4, "a centred crop: {zoomed:?}");
-            // The goal itself still matches as itself, and a farther view as before.
-            assert_eq!(t.search(&goal).scale, 1.0, "{kind:?}");
-            assert_eq!(t.search(&shrink(&goal, 0.5, 120.0)).scale, 0.5, "{kind:?}");
         }
     }
 

@@ -151,7 +151,7 @@ struct TrainArgs {
     memory_input: bool,
     /// The scan memory heads for the best template view among those estimated at least
     /// this free ahead, metres (`control.scan_open_min_m`; `runtime::open_space`); 0 = off.
-    /// The exported file records it (`kprl.scan_gate`). The defaults of the
+    /// The exported file records it (`kprl.scan_gate`). The defaults of the three
     /// `--scan-*` flags are the runtime's.
     #[arg(long, default_value_t = runtime_gate().open_min_m)]
     scan_open_min_m: f32,
@@ -164,14 +164,6 @@ struct TrainArgs {
     /// (`control.scan_extend_to`); 0 = off.
     #[arg(long, default_value_t = runtime_gate().extend_to)]
     scan_extend_to: u32,
-    /// A circle whose best template score is below this heads for the open view nearest to
-    /// straight ahead (`control.scan_explore_below`); 0 = off.
-    #[arg(long, default_value_t = runtime_gate().explore_below)]
-    scan_explore_below: f32,
-    /// A circle whose chosen template window is at least this large (1 = the whole view)
-    /// heads the opposite way (`control.scan_back_off_scale`); 0 = off.
-    #[arg(long, default_value_t = runtime_gate().back_off_scale)]
-    scan_back_off_scale: f32,
     /// Factor on the global descriptors' input scale (sqrt(G) times this). Below 1 the
     /// global FC fits the 2G descriptor entries more slowly than the template and memory
     /// entries beside them.
@@ -458,8 +450,6 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> TrainConfig {
                 open_min_m: a.scan_open_min_m,
                 stop_min_m: a.scan_stop_min_m,
                 extend_to: a.scan_extend_to,
-                explore_below: a.scan_explore_below,
-                back_off_scale: a.scan_back_off_scale,
             },
         },
         seed: a.seed,

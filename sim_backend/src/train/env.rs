@@ -211,11 +211,7 @@ impl<E: Extractor> Worker<E> {
             wk.slots.push(Slot {
                 sim: SimBackend::from_shared_scene(scene, wk.sim_cfg.clone()),
                 goal: Features::boxed(w, h, d),
-                template: {
-                    let mut t = GoalTemplate::new(w, h);
-                    t.set_zoom(cfg.scan_gate.zooms());
-                    t
-                },
+                template: GoalTemplate::new(w, h),
                 teacher: cfg.teacher.policy(),
                 memory: ScanMemory::new(cfg.scan_gate),
                 n_prev: 0,
