@@ -56,8 +56,12 @@ pub struct EpisodeEval {
     /// The smallest geodesic distance to the goal over the episode, m: with `success`
     /// false and this below 1, the robot got there but never faced the goal's way.
     pub closest_m: f64,
-    /// Forward steps the simulator blocked (the robot drove into a wall or furniture).
+    /// Motions the simulated base reported as collided (turns included: a turn next to a
+    /// wall can graze it).
     pub collisions: u32,
+    /// The start lies in the half-plane the goal camera faces
+    /// ([`Episode::starts_in_front_of_goal`]).
+    pub start_in_front: bool,
 }
 
 /// Steps where the keypoint stop rule fired vs where the oracle said success.
@@ -240,6 +244,7 @@ fn run_share(
                 },
             closest_m,
             collisions: outcome.collisions,
+            start_in_front: ep.starts_in_front_of_goal(),
         });
     }
     Ok((out, counts, names.0, names.1))
@@ -316,6 +321,29 @@ pub fn markdown_table(results: &[EvalResult]) -> String {
             r.spl,
             r.mean_steps,
             r.reached_rate
+        ));
+    }
+    s.push_str(
+        "\nSuccess by where the episode starts: in front of the goal camera (between the goal \
+         and what its image shows) or behind it:\n\n\
+         | algorithm | arrival | in front: episodes | in front: success rate | behind: episodes | behind: success rate |\n\
+         |---|---|---|---|---|---|\n",
+    );
+    for r in results {
+        let side = |front: bool| {
+            let e: Vec<&EpisodeEval> = r
+                .episodes
+                .iter()
+                .filter(|e| e.start_in_front == front)
+                .collect();
+            let sr = e.iter().filter(|e| e.success).count() as f64 / e.len().max(1) as f64;
+            (e.len(), sr)
+        };
+        let ((nf, sf), (nb, sb)) = (side(true), side(false));
+        s.push_str(&format!(
+            "| {} | {} | {nf} | {sf:.4} | {nb} | {sb:.4} |\n",
+            r.spec.algorithm,
+            r.spec.arrival.describe()
         ));
     }
     let det: Vec<&EvalResult> = results.iter().filter(|r| r.detector.is_some()).collect();

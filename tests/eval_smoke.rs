@@ -82,6 +82,18 @@ fn evaluation_is_thread_independent_and_its_distances_are_consistent() {
         one.episodes
     );
     assert!(one.reached_rate >= one.success_rate);
+    let front = episodes
+        .iter()
+        .filter(|e| e.starts_in_front_of_goal())
+        .count();
+    assert_eq!(
+        one.episodes.iter().filter(|e| e.start_in_front).count(),
+        front
+    );
     let table = markdown_table(&[one]);
     assert!(table.contains("| reached < 1 m |"), "{table}");
+    assert!(
+        table.contains(&format!("| scan-memory | oracle | {front} | ")),
+        "the start-side table counts the episodes in front: {table}"
+    );
 }

@@ -41,6 +41,16 @@ pub struct Episode {
     pub geodesic_m: f64,
 }
 
+impl Episode {
+    /// The start lies in the half-plane the goal camera faces: the robot begins between
+    /// the goal and what the goal image shows, so driving towards what it recognises
+    /// leads away from the goal. Session 14 found these starts the harder ones.
+    pub fn starts_in_front_of_goal(&self) -> bool {
+        let (dx, dy) = (self.start.x - self.goal.x, self.start.y - self.goal.y);
+        dx * self.goal.yaw.cos() + dy * self.goal.yaw.sin() > 0.0
+    }
+}
+
 impl std::fmt::Display for Episode {
     /// `start (x, y, yaw deg) goal (x, y, yaw deg), geodesic d m`, for logs.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -291,6 +301,27 @@ pub fn sample_episodes(split: Split, count: usize, seed: u64) -> Result<EpisodeS
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_start_in_front_of_the_goal_is_where_the_goal_camera_looks() {
+        let ep = |sx: f64, sy: f64, gyaw_deg: f64| Episode {
+            id: 0,
+            scene_seed: 0,
+            start: Pose::new(sx, sy, 0.0),
+            goal: Pose::new(1.0, 1.0, gyaw_deg.to_radians()),
+            geodesic_m: 1.0,
+        };
+        assert!(
+            ep(2.0, 1.0, 0.0).starts_in_front_of_goal(),
+            "east of a goal facing east"
+        );
+        assert!(!ep(0.0, 1.0, 0.0).starts_in_front_of_goal(), "west of it");
+        assert!(
+            ep(1.0, 0.5, -90.0).starts_in_front_of_goal(),
+            "south of a goal facing south"
+        );
+        assert!(!ep(1.2, 1.5, -90.0).starts_in_front_of_goal());
+    }
 
     #[test]
     fn success_rule() {
