@@ -365,3 +365,24 @@ fn wrong_extractor_file_from_config_is_refused_at_start_up() {
         "{se}"
     );
 }
+
+/// The render fits refuse to fit on a val-split scene (where scan rules are picked), naming
+/// the flag to lower, before rendering anything.
+#[test]
+fn render_fits_refuse_val_scenes() {
+    for (fit, extra, needle) in [
+        ("template-metric", "52", "is in the val split"),
+        ("open-space", "49", "is in the val split"),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_kprl-train"))
+            .args([fit, "--extra-scenes", extra, "--validation-scenes", "1"])
+            .output()
+            .expect("spawn kprl-train");
+        let se = stderr(&o);
+        assert!(!o.status.success(), "{fit} --extra-scenes {extra}: {se}");
+        assert!(
+            se.contains(needle) && se.contains("--extra-scenes"),
+            "{fit} --extra-scenes {extra}: {se}"
+        );
+    }
+}
