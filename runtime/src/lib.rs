@@ -28,7 +28,6 @@ pub mod perception;
 pub mod placeholder;
 pub mod policy;
 pub mod policy_arch;
-pub mod relative_pose;
 pub mod scan_memory;
 pub mod simd;
 pub mod stats;
