@@ -8,7 +8,7 @@
 //! is on (session 14's "in front" problem), and the floor-height distance guess.
 //!
 //! `cargo run --release --example relative_pose [-- --episodes FILE] [--inlier-px P]
-//! [--min-inliers N] [--near R] [--keypoints N] [--ratio R] [--extractor FILE] [--limit N]`
+//! [--min-inliers N] [--near R] [--keypoints N] [--ratio R] [--extractor FILE] [--limit N] [--dump DIR]`
 //! (~30 s at 160x120 for 160 episodes). The simulator's noise is in the actuation,
 //! not the camera, so these are the frames `kprl-eval` sees at those poses.
 use std::sync::Arc;
@@ -61,6 +61,72 @@ fn summary(label: &str, views: &[&View]) {
     );
 }
 
+/// `frame` side by side with `other`, keypoints marked: green where matched (with a line to
+/// the partner), red where not. For looking at what the extractor detects.
+fn draw_pair(
+    path: &std::path::Path,
+    frames: [&Frame; 2],
+    feats: [&Features; 2],
+    m: &MatchSet,
+) -> anyhow::Result<()> {
+    let (w, h) = (frames[0].width as usize, frames[0].height as usize);
+    let mut img = vec![0u8; 2 * w * h * 3];
+    for (side, f) in frames.iter().enumerate() {
+        for y in 0..h {
+            let src = &f.rgb[y * w * 3..(y + 1) * w * 3];
+            let dst = (y * 2 * w + side * w) * 3;
+            img[dst..dst + w * 3].copy_from_slice(src);
+        }
+    }
+    let mut put = |x: i64, y: i64, c: [u8; 3]| {
+        if x >= 0 && y >= 0 && (x as usize) < 2 * w && (y as usize) < h {
+            let i = (y as usize * 2 * w + x as usize) * 3;
+            img[i..i + 3].copy_from_slice(&c);
+        }
+    };
+    let matched = |side: usize, i: usize| {
+        m.pairs.iter().any(|p| {
+            if side == 0 {
+                p.obs as usize == i
+            } else {
+                p.goal as usize == i
+            }
+        })
+    };
+    for (side, f) in feats.iter().enumerate() {
+        for (i, k) in f.keypoints.iter().enumerate() {
+            let c = if matched(side, i) {
+                [0, 255, 0]
+            } else {
+                [255, 0, 0]
+            };
+            let (x, y) = (k.x.round() as i64 + (side * w) as i64, k.y.round() as i64);
+            for d in -2..=2 {
+                put(x + d, y, c);
+                put(x, y + d, c);
+            }
+        }
+    }
+    for p in &m.pairs {
+        let (a, b) = (
+            feats[0].keypoints[p.obs as usize],
+            feats[1].keypoints[p.goal as usize],
+        );
+        for t in 0..=64 {
+            let t = t as f32 / 64.0;
+            let x = a.x + (b.x + w as f32 - a.x) * t;
+            let y = a.y + (b.y - a.y) * t;
+            put(x.round() as i64, y.round() as i64, [255, 255, 0]);
+        }
+    }
+    let file = std::fs::File::create(path)?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), 2 * w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?.write_image_data(&img)?;
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let root = kprl::xfeat_files::repo_root();
     let args: Vec<String> = std::env::args().collect();
@@ -99,6 +165,7 @@ fn main() -> anyhow::Result<()> {
     let set = EpisodeSet::load(&episodes)?;
     let renderer = Renderer::new(w, h);
     let mut frame = Frame::new(w, h);
+    let mut goal_frame = Frame::new(w, h);
     let (mut goal, mut obs) = (Features::boxed(w, h, d), Features::boxed(w, h, d));
     let mut m = MatchSet::default();
     let code = DescriptorCode::default_for(d);
@@ -111,6 +178,12 @@ fn main() -> anyhow::Result<()> {
     let mut n_eps = 0usize;
     let mut scene_cache: Option<(u64, Arc<Scene>)> = None;
     // `--limit N`: the first N episodes only (the larger extractors are slow).
+    // `--dump DIR`: per episode, the view at the first heading beside the goal view, with
+    // keypoints and matches drawn (DIR/episodeN.png).
+    let dump = value("--dump").map(std::path::PathBuf::from);
+    if let Some(d) = &dump {
+        std::fs::create_dir_all(d)?;
+    }
     let limit: usize = value("--limit").map_or(Ok(usize::MAX), |n| n.parse())?;
     for ep in set.episodes.iter().take(limit) {
         let scene = match &scene_cache {
@@ -124,6 +197,9 @@ fn main() -> anyhow::Result<()> {
         n_eps += 1;
         renderer.render(&scene, ep.goal, &mut frame);
         ex.extract(&frame, &mut goal)?;
+        if dump.is_some() {
+            goal_frame.rgb.copy_from_slice(&frame.rgb);
+        }
         // `--near R`: instead of the start, a point R m from the goal (direction from the
         // episode id), to see how the estimate does on the final approach.
         let start = match &near {
@@ -150,6 +226,14 @@ fn main() -> anyhow::Result<()> {
             renderer.render(&scene, pose, &mut frame);
             ex.extract(&frame, &mut obs)?;
             match_features(&obs, &goal, &code, ratio, &mut m);
+            if let (Some(dir), 0) = (&dump, step) {
+                draw_pair(
+                    &dir.join(format!("episode{}.png", ep.id)),
+                    [&frame, &goal_frame],
+                    [&obs, &goal],
+                    &m,
+                )?;
+            }
             n_views += 1;
             n_match_hist[m.n_match().min(n_match_hist.len() - 1)] += 1;
             *by_heading += m.n_match();
