@@ -194,7 +194,6 @@ fn main() -> anyhow::Result<()> {
                 sc
             }
         };
-        n_eps += 1;
         renderer.render(&scene, ep.goal, &mut frame);
         ex.extract(&frame, &mut goal)?;
         if dump.is_some() {
@@ -217,6 +216,8 @@ fn main() -> anyhow::Result<()> {
             }
             None => ep.start,
         };
+        // Counted only here: the means by heading are over the episodes actually run.
+        n_eps += 1;
         let (dx, dy) = (start.x - ep.goal.x, start.y - ep.goal.y);
         let in_front = dx * ep.goal.yaw.cos() + dy * ep.goal.yaw.sin() > 0.0;
         let mut best: Option<View> = None;
@@ -286,7 +287,7 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     println!(
-        "mean n_match by heading offset from the start's (deg): {}",
+        "mean n_match by heading offset from the start's (deg), over {n_eps} episodes: {}",
         by.join(", ")
     );
     let all: Vec<&View> = views.iter().collect();
