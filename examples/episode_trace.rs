@@ -18,7 +18,7 @@ use runtime::control::{ArrivalCheck, ControlLoop, LoopConfig, StepRecord};
 use runtime::msg::{Action, Frame};
 use runtime::scan_memory::ScanMemory;
 use sim_backend::motion::wrap_angle;
-use sim_backend::{EpisodeSet, Scene, SimBackend, SimConfig};
+use sim_backend::{EpisodeSet, Scene, SimBackend};
 
 struct Tracer<'a> {
     sim: &'a SimBackend,
@@ -114,13 +114,7 @@ fn main() -> anyhow::Result<()> {
     let clock = SimClock::new();
     let sim = SimBackend::with_clock(
         Scene::generate(ep.scene_seed),
-        SimConfig {
-            width: w,
-            height: h,
-            noise: true,
-            seed: 0,
-            ..SimConfig::default()
-        },
+        kprl::eval::sim_config(w, h),
         Arc::new(clock.clone()),
     );
     let mut lp = ControlLoop::new(

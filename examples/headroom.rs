@@ -28,7 +28,7 @@ use runtime::msg::{Action, Frame};
 use runtime::placeholder::ScanMemoryPolicy;
 use runtime::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 use sim_backend::motion::wrap_angle;
-use sim_backend::{EpisodeSet, Scene, SimBackend, SimConfig};
+use sim_backend::{EpisodeSet, Scene, SimBackend};
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum Respond {
@@ -136,13 +136,7 @@ fn main() -> anyhow::Result<()> {
     let first = set.episodes.first().context("no episodes")?;
     let extractor = wiring::build_extractor(&cfg)?;
     let (w, h) = extractor.input_size();
-    let sim_cfg = SimConfig {
-        width: w,
-        height: h,
-        noise: true,
-        seed: 0,
-        ..SimConfig::default()
-    };
+    let sim_cfg = kprl::eval::sim_config(w, h);
     let clock = SimClock::new();
     let mk = |seed: u64| {
         SimBackend::with_clock(

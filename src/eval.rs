@@ -170,13 +170,7 @@ fn run_share(
     let policy = wiring::build_policy(&cfg, extractor.global_dim())?;
     let names = (extractor.name().to_string(), policy.name().to_string());
     let (w, h) = extractor.input_size();
-    let sim_cfg = SimConfig {
-        width: w,
-        height: h,
-        noise: true,
-        seed: 0,
-        ..SimConfig::default()
-    };
+    let sim_cfg = sim_config(w, h);
     let clock = SimClock::new();
     let mk = |seed: u64| {
         SimBackend::with_clock(scene_for(seed), sim_cfg.clone(), Arc::new(clock.clone()))
@@ -248,6 +242,19 @@ fn run_share(
         });
     }
     Ok((out, counts, names.0, names.1))
+}
+
+/// The simulator settings of an evaluation at `width x height`: actuation noise on, noise
+/// seed 0 (each episode reseeds with its id). Research tools that claim to reproduce
+/// `kprl-eval` (`examples/headroom`, `examples/episode_trace`) take theirs from here.
+pub fn sim_config(width: u32, height: u32) -> SimConfig {
+    SimConfig {
+        width,
+        height,
+        noise: true,
+        seed: 0,
+        ..SimConfig::default()
+    }
 }
 
 /// Evaluates `spec` on `episodes` with `threads` worker threads.

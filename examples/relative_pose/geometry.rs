@@ -24,6 +24,7 @@
 use nalgebra::{Matrix2, Matrix4, SymmetricEigen, Vector2, Vector4};
 
 use runtime::features::{Features, MatchSet, MAX_KEYPOINTS};
+use sim_backend::render::Pinhole;
 
 /// Pinhole intrinsics in the extractor's pixel coordinates.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -35,13 +36,12 @@ pub struct Intrinsics {
 }
 
 impl Intrinsics {
-    /// A centred pinhole with horizontal field of view `hfov_deg` for `width x height`
-    /// images.
-    pub fn from_hfov(width: u32, height: u32, hfov_deg: f32) -> Self {
+    /// The simulator renderer's camera (`sim_backend::render::Renderer::pinhole`).
+    pub fn of(cam: &Pinhole) -> Self {
         Intrinsics {
-            f: (width as f32 / 2.0) / (hfov_deg.to_radians() / 2.0).tan(),
-            cx: width as f32 / 2.0,
-            cy: height as f32 / 2.0,
+            f: cam.f as f32,
+            cx: cam.cx as f32,
+            cy: cam.cy as f32,
         }
     }
 
@@ -371,7 +371,7 @@ mod tests {
         goal: (f32, f32, f32),
         outliers: usize,
     ) -> (Box<Features>, Box<Features>, MatchSet, Intrinsics) {
-        let k = Intrinsics::from_hfov(160, 120, 90.0);
+        let k = Intrinsics::of(&sim_backend::render::Renderer::new(160, 120).pinhole());
         let (mut o, mut g) = (Features::boxed(160, 120, 8), Features::boxed(160, 120, 8));
         let mut m = MatchSet::default();
         let mut draw = Draw(7);

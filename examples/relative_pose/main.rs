@@ -21,7 +21,7 @@ mod geometry;
 
 use geometry::{estimate, Intrinsics, PoseConfig};
 use sim_backend::motion::{wrap_angle, Pose};
-use sim_backend::render::{Renderer, HFOV_DEG};
+use sim_backend::render::Renderer;
 use sim_backend::scene::CAMERA_HEIGHT;
 use sim_backend::{EpisodeSet, Scene};
 
@@ -161,9 +161,9 @@ fn main() -> anyhow::Result<()> {
     )?;
     let (w, h) = ex.input_size();
     let d = ex.desc_dim();
-    let k = Intrinsics::from_hfov(w, h, HFOV_DEG);
     let set = EpisodeSet::load(&episodes)?;
     let renderer = Renderer::new(w, h);
+    let k = Intrinsics::of(&renderer.pinhole());
     let mut frame = Frame::new(w, h);
     let mut goal_frame = Frame::new(w, h);
     let (mut goal, mut obs) = (Features::boxed(w, h, d), Features::boxed(w, h, d));
