@@ -8,7 +8,8 @@
 //! is on (session 14's "in front" problem), and the floor-height distance guess.
 //!
 //! `cargo run --release --example relative_pose [-- --episodes FILE] [--inlier-px P]
-//! [--min-inliers N] [--near R] [--keypoints N] [--ratio R] [--extractor FILE] [--limit N] [--dump DIR]`
+//! [--min-inliers N] [--near R] [--keypoints N] [--ratio R] [--extractor FILE [--upsample S]] [--limit N]
+//! [--dump DIR]`
 //! (~30 s at 160x120 for 160 episodes). The simulator's noise is in the actuation,
 //! not the camera, so these are the frames `kprl-eval` sees at those poses.
 use std::sync::Arc;
@@ -156,6 +157,9 @@ fn main() -> anyhow::Result<()> {
         },
         &OnnxExtractorConfig {
             max_keypoints: value("--keypoints").map_or(Ok(48), |k| k.parse())?,
+            // `--upsample S` with a graph S times the render size: renders stay small,
+            // detection runs on a finer grid (the runtime's `models.extractor_upsample`).
+            upsample: value("--upsample").map_or(Ok(1), |s| s.parse())?,
             ..OnnxExtractorConfig::default()
         },
     )?;
