@@ -132,10 +132,12 @@ fn main() -> anyhow::Result<()> {
         samples(scene, ep.goal, 10, &mut rng, &renderer, &mut ex, &mut val)?;
     }
     for (name, v) in [("fit", &fit), ("val", &val)] {
-        let mut f = std::fs::File::create(dir.join(format!("{name}.f32")))?;
+        let mut f =
+            std::io::BufWriter::new(std::fs::File::create(dir.join(format!("{name}.f32")))?);
         for x in v.iter() {
             f.write_all(&x.to_le_bytes())?;
         }
+        f.flush()?;
         println!("{name}: {} rows of {row}", v.len() / row);
     }
     Ok(())
