@@ -9,7 +9,8 @@
 //! frames as 80x60 grey (padded to 80x64), stacked as two channels (so filters compare the two images
 //! locally); mirrored pairs as augmentation (the label does not change). Four stride-2 4x4
 //! convolutions (16-32-64-64), FC 64, one logit; AdamW, binary cross-entropy. Prints the
-//! val AUC after each epoch.
+//! val AUC after each epoch. The data are deterministic; the weights' initialisation is not
+//! (candle 0.11 cannot seed its CPU generator), so a re-run's AUC differs by a few hundredths.
 //!
 //! `cargo run --release --example infront_cnn [-- --goals 40 --views 20 --epochs 8]`
 use anyhow::Context as _;
@@ -17,12 +18,13 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{conv2d, linear, Conv2dConfig, Optimizer, VarBuilder, VarMap};
 use runtime::msg::Frame;
 use sim_backend::motion::Pose;
-use sim_backend::nav::NavGrid;
 use sim_backend::render::Renderer;
 use sim_backend::rng::Rng;
 use sim_backend::scene::TRAIN_SCENE_SEEDS;
 use sim_backend::{EpisodeSet, Scene};
 
+#[path = "common/goal_views.rs"]
+mod goal_views;
 const W: usize = 80;
 /// 60 rows of image plus 2 zero rows above and below, so every stride-2 layer halves exactly.
 const H: usize = 64;
@@ -60,27 +62,11 @@ fn pairs(
     r.render(scene, goal, &mut goal_frame);
     let mut g = Vec::with_capacity(PX);
     grey_half(&goal_frame, &mut g);
-    let cells: Vec<(f32, f32)> = scene
-        .nav
-        .navigable_cells()
-        .map(|(a, b)| NavGrid::centre_of(a, b))
-        .filter(|&(px, py)| {
-            let d = ((px as f64 - goal.x).powi(2) + (py as f64 - goal.y).powi(2)).sqrt();
-            (1.5..=5.0).contains(&d)
-        })
-        .collect();
-    if cells.is_empty() {
-        return;
-    }
-    let (c, s) = (goal.yaw.cos(), goal.yaw.sin());
-    for _ in 0..n {
-        let (px, py) = cells[rng.index(cells.len())];
-        let yaw = goal.yaw + rng.range_f64(-30.0, 30.0).to_radians();
-        let pose = Pose::new(px as f64, py as f64, yaw);
+    for pose in goal_views::view_poses(scene, goal, n, rng) {
         r.render(scene, pose, &mut frame);
         grey_half(&frame, x);
         x.extend_from_slice(&g);
-        let along = (pose.x - goal.x) * c + (pose.y - goal.y) * s;
+        let (along, _) = goal_views::offsets(goal, pose);
         y.push((along > 0.0) as u8 as f32);
     }
 }

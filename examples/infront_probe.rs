@@ -14,13 +14,14 @@ use runtime::msg::Frame;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
 use sim_backend::motion::Pose;
-use sim_backend::nav::NavGrid;
 use sim_backend::render::Renderer;
 use sim_backend::rng::Rng;
 use sim_backend::scene::TRAIN_SCENE_SEEDS;
 use sim_backend::{EpisodeSet, Scene};
 use std::io::Write as _;
 
+#[path = "common/goal_views.rs"]
+mod goal_views;
 const SMALL_W: usize = 40;
 const SMALL_H: usize = 30;
 
@@ -50,7 +51,7 @@ fn samples(
     renderer: &Renderer,
     ex: &mut OnnxExtractor,
     out: &mut Vec<f32>,
-) -> anyhow::Result<usize> {
+) -> anyhow::Result<()> {
     let (w, h) = ex.input_size();
     let mut frame = Frame::new(w, h);
     let mut goal_frame = Frame::new(w, h);
@@ -60,28 +61,10 @@ fn samples(
     );
     renderer.render(scene, goal, &mut goal_frame);
     ex.extract(&goal_frame, &mut fg)?;
-    let cells: Vec<(f32, f32)> = scene
-        .nav
-        .navigable_cells()
-        .map(|(a, b)| NavGrid::centre_of(a, b))
-        .filter(|&(x, y)| {
-            let d = ((x as f64 - goal.x).powi(2) + (y as f64 - goal.y).powi(2)).sqrt();
-            (1.5..=5.0).contains(&d)
-        })
-        .collect();
-    if cells.is_empty() {
-        return Ok(0);
-    }
-    let (c, s) = (goal.yaw.cos(), goal.yaw.sin());
-    for _ in 0..n {
-        let (x, y) = cells[rng.index(cells.len())];
-        let yaw = goal.yaw + rng.range_f64(-30.0, 30.0).to_radians();
-        let pose = Pose::new(x as f64, y as f64, yaw);
+    for pose in goal_views::view_poses(scene, goal, n, rng) {
         renderer.render(scene, pose, &mut frame);
         ex.extract(&frame, &mut fo)?;
-        let (dx, dy) = (pose.x - goal.x, pose.y - goal.y);
-        let along = dx * c + dy * s;
-        let lateral = -dx * s + dy * c;
+        let (along, lateral) = goal_views::offsets(goal, pose);
         out.extend([
             (along > 0.0) as u8 as f32,
             along as f32,
@@ -93,7 +76,7 @@ fn samples(
         grey_small(&frame, out);
         grey_small(&goal_frame, out);
     }
-    Ok(n)
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
