@@ -78,6 +78,9 @@ pub struct RangeRow {
     /// Median match time per pair, ms of CPU time.
     pub match_ms_p50: f64,
     pub cells: Vec<RangeCell>,
+    /// The same at each episode's start pose (1.5-5 m from the goal, heading 30-90 degrees
+    /// away): the floor the policy's count starts from.
+    pub start: RangeCell,
 }
 
 /// A goal and its views, rendered once and shared by every row.
@@ -85,7 +88,8 @@ struct GoalViews {
     goal: Frame,
     goal_pose: Pose,
     goal_depth: Vec<f32>,
-    /// (distance index, pose, frame) of the free backed-off poses.
+    /// (distance index, pose, frame) of the free backed-off poses; distance index
+    /// `distances_m.len()` is the episode's start pose.
     views: Vec<(usize, Pose, Frame)>,
 }
 
@@ -140,6 +144,9 @@ fn render_goals(episodes: &[Episode], spec: &MatchRangeSpec) -> Result<Vec<GoalV
             renderer.render(scene, pose, &mut f);
             views.push((di, pose, f));
         }
+        let mut f = Frame::new(w, h);
+        renderer.render(scene, ep.start, &mut f);
+        views.push((spec.distances_m.len(), ep.start, f));
         out.push(GoalViews {
             goal,
             goal_pose: ep.goal,
@@ -150,7 +157,8 @@ fn render_goals(episodes: &[Episode], spec: &MatchRangeSpec) -> Result<Vec<GoalV
     Ok(out)
 }
 
-/// Correct matches of `m` (view = obs, goal = goal) by reprojecting the goal keypoints.
+/// Which matches of `m` (view = obs, goal = goal) are correct, by reprojecting the goal
+/// keypoints.
 fn correct_matches(
     m: &MatchSet,
     view: &Features,
@@ -159,12 +167,12 @@ fn correct_matches(
     g: &GoalViews,
     renderer: &Renderer,
     tol: f64,
-) -> usize {
+) -> Vec<bool> {
     let cam = renderer.pinhole();
     let (w, h) = renderer.resolution();
     m.pairs
         .iter()
-        .filter(|p| {
+        .map(|p| {
             let kg = &goal.keypoints[p.goal as usize];
             let ko = &view.keypoints[p.obs as usize];
             // Depth of the pixel holding the keypoint; back-projected at its continuous
@@ -178,7 +186,7 @@ fn correct_matches(
                 None => false,
             }
         })
-        .count()
+        .collect()
 }
 
 /// Measures every (upsample, K, rule) of `spec` on the goals of `episodes`. `extractor_file`
@@ -208,8 +216,8 @@ pub fn match_range(
             ex.extract(&goals[0].goal, &mut gf)?;
             let mut extract_ms = Vec::new();
             let mut match_ms: Vec<Vec<f64>> = vec![Vec::new(); spec.rules.len()];
-            // [rule][distance] -> (views, raw, correct, with >= min_correct)
-            let mut acc = vec![vec![(0usize, 0usize, 0usize, 0usize); nd]; spec.rules.len()];
+            // [rule][distance, then start] -> counts
+            let mut acc = vec![vec![Acc::default(); nd + 1]; spec.rules.len()];
             for g in &goals {
                 let t = crate::bench::thread_cpu_ns();
                 ex.extract(&g.goal, &mut gf)?;
@@ -222,38 +230,40 @@ pub fn match_range(
                         let t = crate::bench::thread_cpu_ns();
                         match_features(&vf, &gf, &code, rule, k, &mut m);
                         match_ms[ri].push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
-                        let ok =
+                        let correct =
                             correct_matches(&m, &vf, *pose, &gf, g, &renderer, spec.tolerance_px);
+                        let ok = correct.iter().filter(|&&c| c).count();
                         let a = &mut acc[ri][*di];
-                        a.0 += 1;
-                        a.1 += m.n_match();
-                        a.2 += ok;
-                        a.3 += (ok >= spec.min_correct) as usize;
+                        a.views += 1;
+                        a.raw += m.n_match();
+                        a.correct += ok;
+                        a.enough += (ok >= spec.min_correct) as usize;
                     }
                 }
             }
             let extract_p50 = median(extract_ms);
             for (ri, rule) in spec.rules.iter().enumerate() {
+                let cell = |distance_m: f64, a: &Acc| {
+                    let per = |x: usize| {
+                        if a.views == 0 {
+                            f64::NAN
+                        } else {
+                            x as f64 / a.views as f64
+                        }
+                    };
+                    RangeCell {
+                        distance_m,
+                        views: a.views,
+                        mean_raw: per(a.raw),
+                        mean_correct: per(a.correct),
+                        share_min_correct: per(a.enough),
+                    }
+                };
                 let cells = spec
                     .distances_m
                     .iter()
                     .zip(&acc[ri])
-                    .map(|(&distance_m, &(n, raw, ok, enough))| {
-                        let per = |x: usize| {
-                            if n == 0 {
-                                f64::NAN
-                            } else {
-                                x as f64 / n as f64
-                            }
-                        };
-                        RangeCell {
-                            distance_m,
-                            views: n,
-                            mean_raw: per(raw),
-                            mean_correct: per(ok),
-                            share_min_correct: per(enough),
-                        }
-                    })
+                    .map(|(&d, a)| cell(d, a))
                     .collect();
                 let row = RangeRow {
                     upsample: up,
@@ -262,6 +272,7 @@ pub fn match_range(
                     extract_ms_p50: extract_p50,
                     match_ms_p50: median(std::mem::take(&mut match_ms[ri])),
                     cells,
+                    start: cell(f64::NAN, &acc[ri][nd]),
                 };
                 progress(&row);
                 rows.push(row);
@@ -269,6 +280,16 @@ pub fn match_range(
         }
     }
     Ok(rows)
+}
+
+/// Counts of one (rule, distance) over its views.
+#[derive(Clone, Copy, Debug, Default)]
+struct Acc {
+    views: usize,
+    raw: usize,
+    correct: usize,
+    /// Views with at least `min_correct` correct matches.
+    enough: usize,
 }
 
 fn load(path: &Path, upsample: usize, keypoints: usize) -> Result<OnnxExtractor> {
@@ -285,23 +306,28 @@ fn load(path: &Path, upsample: usize, keypoints: usize) -> Result<OnnxExtractor>
     })
 }
 
-/// The table as Markdown: one row per (scale, K, rule); per distance "raw / correct / share".
+/// The tables as Markdown: one row per (scale, K, rule); per distance "raw / correct /
+/// share", then the episode start pose.
 pub fn markdown(rows: &[RangeRow], spec: &MatchRangeSpec) -> String {
-    let mut s = String::from("| scale | K | rule | extract ms | match ms |");
-    for d in &spec.distances_m {
-        s.push_str(&format!(" {d} m |"));
-    }
-    s.push_str("\n|---|---|---|---|---|");
-    for _ in &spec.distances_m {
-        s.push_str("---|");
-    }
-    s.push('\n');
+    let header = |s: &mut String, first: &str| {
+        s.push_str(first);
+        for d in &spec.distances_m {
+            s.push_str(&format!(" {d} m |"));
+        }
+        s.push_str(" start |\n|---|---|---|---|---|");
+        for _ in 0..=spec.distances_m.len() {
+            s.push_str("---|");
+        }
+        s.push('\n');
+    };
+    let mut s = String::new();
+    header(&mut s, "| scale | K | rule | extract ms | match ms |");
     for r in rows {
         s.push_str(&format!(
             "| {}x | {} | {} | {:.2} | {:.3} |",
             r.upsample, r.keypoints, r.rule, r.extract_ms_p50, r.match_ms_p50
         ));
-        for c in &r.cells {
+        for c in r.cells.iter().chain([&r.start]) {
             s.push_str(&format!(
                 " {:.1} / {:.1} / {:.0} % |",
                 c.mean_raw,
@@ -311,19 +337,20 @@ pub fn markdown(rows: &[RangeRow], spec: &MatchRangeSpec) -> String {
         }
         s.push('\n');
     }
+    let views = |r: &RangeRow| {
+        r.cells
+            .iter()
+            .chain([&r.start])
+            .map(|c| c.views.to_string())
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
     s.push_str(&format!(
-        "\nEach distance: mean raw matches / mean correct matches (reprojection <= {} px) / \
-         share of goals with >= {} correct. Views per distance: {}.\n",
+        "\nEach cell: mean raw matches / mean correct matches (reprojection <= {} px) / \
+         share of views with >= {} correct; \"start\" is each episode's start pose. Views: {}.\n",
         spec.tolerance_px,
         spec.min_correct,
-        rows.first()
-            .map(|r| r
-                .cells
-                .iter()
-                .map(|c| c.views.to_string())
-                .collect::<Vec<_>>()
-                .join(" / "))
-            .unwrap_or_default()
+        rows.first().map(views).unwrap_or_default()
     ));
     s
 }

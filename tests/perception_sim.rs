@@ -694,6 +694,57 @@ fn the_default_matcher_keeps_more_correct_matches() {
     );
 }
 
+/// `kprl-eval match-range` on the first 24 val goals with the defaults (K = 256, cosine
+/// 0.82): correct matches fall from the goal's vicinity to the episode start poses, the
+/// floor the policy's count starts from. Measured on all 160 val goals: correct 47.3 at
+/// 0.5 m, 16.8 at 1 m, 1.0 at the start; raw 106.4 / 66.2 / 23.8 (the table in
+/// `docs/matching.md`).
+#[test]
+fn match_range_counts_fall_from_the_goal_to_the_start() {
+    let Some(files) = model_files() else { return };
+    let path = repo_root().join("models/eval/val_episodes.json");
+    let mut eps = sim_backend::EpisodeSet::load(&path).unwrap().episodes;
+    eps.truncate(24);
+    let spec = kprl::match_range::MatchRangeSpec {
+        distances_m: vec![0.5, 1.0],
+        keypoints: vec![runtime::features::DEFAULT_KEYPOINTS],
+        rules: vec![runtime::features::MatchRule::default()],
+        ..Default::default()
+    };
+    let rows = kprl::match_range::match_range(
+        &eps,
+        &spec,
+        &[1],
+        &|_| Ok(files.f32.clone()),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(rows.len(), 1);
+    let r = &rows[0];
+    eprintln!("{}", kprl::match_range::markdown(&rows, &spec));
+    let (near, far, start) = (&r.cells[0], &r.cells[1], &r.start);
+    assert_eq!(start.views, 24, "every episode has a start view");
+    assert!(near.views >= 10, "only {} goals with 0.5 m free behind", near.views);
+    assert!(
+        near.mean_correct > far.mean_correct && far.mean_correct > 3.0 * start.mean_correct,
+        "correct matches 0.5 m {:.1}, 1 m {:.1}, start {:.1}: not falling",
+        near.mean_correct,
+        far.mean_correct,
+        start.mean_correct
+    );
+    assert!(
+        near.share_min_correct >= 0.8,
+        "only {:.0} % of goals keep >= 5 correct matches at 0.5 m",
+        100.0 * near.share_min_correct
+    );
+    assert!(
+        near.mean_raw > 2.0 * start.mean_raw,
+        "raw matches 0.5 m {:.1} vs start {:.1}",
+        near.mean_raw,
+        start.mean_raw
+    );
+}
+
 /// The acceptance criterion, f32 >= 80 % within 3 px on the sim pairs, at 2x
 /// detection scale (`OnnxExtractorConfig::upsample = 2`: a 320x240 graph on the 160x120
 /// frames upsampled bilinearly; keypoints and the 3 px tolerance in 160x120 frame pixels).
