@@ -11,6 +11,9 @@
 //! - `builtin:pbvs:depth_noise=S`: the goal depth multiplied per pixel by `1 + S n`,
 //!   `n` standard normal (seeded by the episode id).
 //!
+//! - `builtin:pbvs:min_inliers=N`: the pose RANSAC's consensus minimum instead of the
+//!   policy's default (`pbvs::PbvsConfig::new`).
+//!
 //! Options combine with commas: `builtin:pbvs:corr=oracle,depth_noise=0.05`.
 
 use std::sync::{Arc, Mutex};
@@ -28,6 +31,8 @@ pub struct PbvsSpec {
     pub oracle_correspondences: bool,
     /// Multiplicative goal-depth noise (standard deviation, e.g. 0.05 for 5 %).
     pub depth_noise: f64,
+    /// The pose RANSAC's minimum consensus, when not the policy's default.
+    pub min_inliers: Option<usize>,
 }
 
 /// `Some` for a `builtin:pbvs...` policy name, `None` for any other name.
@@ -55,9 +60,21 @@ pub fn parse_pbvs(name: &str) -> Result<Option<PbvsSpec>> {
                 }
                 spec.depth_noise = s;
             }
+            Some(("min_inliers", v)) => {
+                let n: usize = v
+                    .parse()
+                    .with_context(|| format!("policy {name:?}: min_inliers = {v:?}"))?;
+                if !(3..=runtime::features::MAX_KEYPOINTS).contains(&n) {
+                    bail!(
+                        "policy {name:?}: min_inliers must be in 3..={}, got {n}",
+                        runtime::features::MAX_KEYPOINTS
+                    );
+                }
+                spec.min_inliers = Some(n);
+            }
             _ => bail!(
                 "policy {name:?}: unknown option {kv:?} (use corr=oracle, corr=matches, \
-                 depth_noise=S)"
+                 depth_noise=S, min_inliers=N)"
             ),
         }
     }
@@ -182,11 +199,15 @@ pub fn build_pbvs(
     sim: &SimBackend,
 ) -> (PbvsPolicy, PbvsHandle, Option<OracleCorrespondences>) {
     let (width, height) = sim.renderer().resolution();
-    let cfg = PbvsConfig {
+    let mut cfg = PbvsConfig {
         intrinsics: sim_intrinsics(sim),
         odometry: calibrated_odometry(),
         ..PbvsConfig::new(width, height)
     };
+    if let Some(n) = spec.min_inliers {
+        cfg.ransac.min_inliers = n;
+        cfg.min_matches = cfg.min_matches.max(n);
+    }
     if spec.oracle_correspondences {
         let oracle = OracleCorrespondences::new(width, height);
         let (p, h) = PbvsPolicy::with_source(cfg, Box::new(oracle.clone()));
@@ -272,6 +293,8 @@ mod tests {
             parse_pbvs("builtin:pbvs").unwrap(),
             Some(PbvsSpec::default())
         );
+        let s = parse_pbvs("builtin:pbvs:min_inliers=12").unwrap().unwrap();
+        assert_eq!(s.min_inliers, Some(12));
         let s = parse_pbvs("builtin:pbvs:corr=oracle,depth_noise=0.2")
             .unwrap()
             .unwrap();
@@ -282,6 +305,8 @@ mod tests {
             "builtin:pbvs:corr=magic",
             "builtin:pbvs:depth_noise=-1",
             "builtin:pbvs:depth_noise=abc",
+            "builtin:pbvs:min_inliers=2",
+            "builtin:pbvs:min_inliers=x",
         ] {
             assert!(parse_pbvs(bad).is_err(), "{bad}");
         }

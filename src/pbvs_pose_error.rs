@@ -184,6 +184,7 @@ pub fn pose_error(
             let ps = PbvsSpec {
                 oracle_correspondences,
                 depth_noise,
+                min_inliers: None,
             };
             let (policy, handle, oracle) = build_pbvs(&ps, &sim);
             let lp = ControlLoop::new(

@@ -53,6 +53,7 @@ fn oracle_correspondences_give_the_true_relative_pose() {
     let spec = PbvsSpec {
         oracle_correspondences: true,
         depth_noise: 0.0,
+        min_inliers: None,
     };
     let (policy, handle, oracle) = build_pbvs(&spec, &sim);
     let oracle = oracle.unwrap();
@@ -123,6 +124,7 @@ fn pbvs_steps_do_not_allocate_after_warm_up() {
         let spec = PbvsSpec {
             oracle_correspondences,
             depth_noise: 0.0,
+            min_inliers: None,
         };
         let (policy, handle, oracle) = build_pbvs(&spec, &sim);
         let mut lp = ControlLoop::new(
