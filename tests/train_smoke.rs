@@ -41,6 +41,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
             memory_input: false,
             teacher: Teacher::Oracle,
             scan_gate: Default::default(),
+            start_range_m: [1.5, 5.0],
         },
         seed: 3,
         frames,

@@ -191,8 +191,20 @@ fn centre_f64(a: usize) -> f64 {
 
 /// Samples one episode in `scene`, or `None` if this attempt found no valid start.
 pub fn sample_episode(scene: &Scene, rng: &mut Rng, id: u64) -> Option<Episode> {
+    sample_episode_within(scene, rng, id, START_MIN_M, START_MAX_M)
+}
+
+/// [`sample_episode`] with the start `min_m..=max_m` geodesic from the goal instead of the
+/// task's 1.5-5.0 m (a training curriculum; evaluation episodes keep the task's range).
+pub fn sample_episode_within(
+    scene: &Scene,
+    rng: &mut Rng,
+    id: u64,
+    min_m: f64,
+    max_m: f64,
+) -> Option<Episode> {
     let cells: Vec<(usize, usize)> = scene.nav.navigable_cells().collect();
-    sample_with_cells(scene, &cells, rng, id)
+    sample_with_cells(scene, &cells, rng, id, min_m, max_m)
 }
 
 fn sample_with_cells(
@@ -200,6 +212,8 @@ fn sample_with_cells(
     cells: &[(usize, usize)],
     rng: &mut Rng,
     id: u64,
+    min_m: f64,
+    max_m: f64,
 ) -> Option<Episode> {
     if cells.is_empty() {
         return None;
@@ -211,10 +225,10 @@ fn sample_with_cells(
     if view_clearance(scene, goal) < 1.0 {
         return None;
     }
-    let field = DistanceField::from_goal(&scene.nav, gx, gy, START_MAX_M as f32 + 0.3)?;
+    let field = DistanceField::from_goal(&scene.nav, gx, gy, max_m as f32 + 0.3)?;
     let mut starts = Vec::new();
     for (k, &d) in field.dist.iter().enumerate() {
-        if d.is_finite() && (d as f64) >= START_MIN_M && (d as f64) <= START_MAX_M {
+        if d.is_finite() && (d as f64) >= min_m && (d as f64) <= max_m {
             starts.push(k);
         }
     }
@@ -225,7 +239,7 @@ fn sample_with_cells(
     let (sa, sb) = (k % field.nx, k / field.nx);
     let (sx, sy) = NavGrid::centre_of(sa, sb);
     let geodesic = field.at(sx, sy) as f64;
-    if !(START_MIN_M..=START_MAX_M).contains(&geodesic) {
+    if !(min_m..=max_m).contains(&geodesic) {
         return None;
     }
     let off = rng
@@ -259,7 +273,14 @@ pub fn sample_episodes_in_scene(
     let mut attempts = 0;
     while out.len() < count && attempts < count * 50 + 100 {
         attempts += 1;
-        if let Some(e) = sample_with_cells(scene, &cells, &mut rng, first_id + out.len() as u64) {
+        if let Some(e) = sample_with_cells(
+            scene,
+            &cells,
+            &mut rng,
+            first_id + out.len() as u64,
+            START_MIN_M,
+            START_MAX_M,
+        ) {
             out.push(e);
         }
     }
@@ -321,6 +342,25 @@ mod tests {
             "south of a goal facing south"
         );
         assert!(!ep(1.2, 1.5, -90.0).starts_in_front_of_goal());
+    }
+
+    #[test]
+    fn curriculum_starts_lie_in_the_asked_range() {
+        let scene = Scene::generate(crate::TRAIN_SCENE_SEEDS[0]);
+        let mut rng = Rng::new(9);
+        let eps: Vec<Episode> = (0..400)
+            .filter_map(|id| sample_episode_within(&scene, &mut rng, id, 0.5, 2.0))
+            .collect();
+        assert!(
+            eps.len() >= 40,
+            "only {} episodes in 400 attempts",
+            eps.len()
+        );
+        assert!(eps.iter().all(|e| (0.5..=2.0).contains(&e.geodesic_m)));
+        assert!(
+            eps.iter().any(|e| e.geodesic_m < 1.0),
+            "no start within the 1 m success radius"
+        );
     }
 
     #[test]

@@ -206,6 +206,10 @@ struct TrainArgs {
     /// Episode step limit during training.
     #[arg(long, default_value_t = 500)]
     max_steps: u32,
+    /// Geodesic start distance of the training episodes, MIN,MAX metres (a curriculum
+    /// stage; the task's, and every evaluation's, is 1.5,5).
+    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [1.5, 5.0])]
+    start_distance: Vec<f64>,
     #[arg(long, default_value_t = 0.01)]
     ent_coef: f32,
     #[command(flatten)]
@@ -476,6 +480,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> Result<TrainConfig> {
                 stop_min_m: a.scan_stop_min_m,
                 extend_to: a.scan_extend_to,
             },
+            start_range_m: start_range(&a.start_distance)?,
         },
         seed: a.seed,
         frames: a.frames,
@@ -1046,4 +1051,16 @@ fn export(dir: &Path) -> Result<()> {
         int8_path.display()
     );
     Ok(())
+}
+
+/// `--start-distance MIN,MAX` checked: both finite, 0 < MIN <= MAX <= 10 m.
+fn start_range(v: &[f64]) -> Result<[f64; 2]> {
+    match *v {
+        [lo, hi] if lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi && hi <= 10.0 => {
+            Ok([lo, hi])
+        }
+        _ => bail!(
+            "--start-distance {v:?}: expected MIN,MAX metres with 0 < MIN <= MAX <= 10, e.g. 0.5,2"
+        ),
+    }
 }

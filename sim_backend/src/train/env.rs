@@ -19,7 +19,7 @@ use runtime::policy::{Policy, PolicyInput, PolicyOutput};
 use runtime::scan_memory::ScanMemory;
 use runtime::template::{GoalTemplate, TemplateMatch};
 
-use crate::episode::sample_episode;
+use crate::episode::sample_episode_within;
 use crate::rng::{mix_seed, Rng};
 use crate::{Scene, SimBackend, SimConfig};
 
@@ -97,6 +97,14 @@ pub struct EnvConfig {
     /// as in older runs).
     #[serde(default)]
     pub scan_gate: runtime::scan_memory::OpenGate,
+    /// Geodesic start distance of training episodes, metres (a curriculum stage may start
+    /// nearer than the task's 1.5-5.0 m; absent in older run configs: the task's range).
+    #[serde(default = "task_start_range")]
+    pub start_range_m: [f64; 2],
+}
+
+fn task_start_range() -> [f64; 2] {
+    [crate::episode::START_MIN_M, crate::episode::START_MAX_M]
 }
 
 fn ratio_0_8() -> MatchRule {
@@ -246,7 +254,8 @@ impl<E: Extractor> Worker<E> {
         let scene = self.scenes[self.rng.index(self.scenes.len())].clone();
         let ep = loop {
             self.next_id += 1;
-            if let Some(ep) = sample_episode(&scene, &mut self.rng, self.next_id) {
+            let [lo, hi] = self.cfg.start_range_m;
+            if let Some(ep) = sample_episode_within(&scene, &mut self.rng, self.next_id, lo, hi) {
                 break ep;
             }
         };
@@ -449,7 +458,7 @@ mod tests {
         // The first episode whose goal has free floor 2 m behind it.
         let (ep, behind) = (1..200)
             .find_map(|id| {
-                let ep = sample_episode(&scene, &mut rng, id)?;
+                let ep = crate::episode::sample_episode(&scene, &mut rng, id)?;
                 let g = ep.goal;
                 let behind = Pose::new(g.x - 2.0 * g.yaw.cos(), g.y - 2.0 * g.yaw.sin(), g.yaw);
                 sim.set_episode(&ep).ok()?;
@@ -487,6 +496,7 @@ mod tests {
             memory_input,
             teacher,
             scan_gate: Default::default(),
+            start_range_m: task_start_range(),
         }
     }
 
