@@ -711,20 +711,19 @@ fn match_range_counts_fall_from_the_goal_to_the_start() {
         rules: vec![runtime::features::MatchRule::default()],
         ..Default::default()
     };
-    let rows = kprl::match_range::match_range(
-        &eps,
-        &spec,
-        &[1],
-        &|_| Ok(files.f32.clone()),
-        &mut |_| {},
-    )
-    .unwrap();
+    let rows =
+        kprl::match_range::match_range(&eps, &spec, &[1], &|_| Ok(files.f32.clone()), &mut |_| {})
+            .unwrap();
     assert_eq!(rows.len(), 1);
     let r = &rows[0];
     eprintln!("{}", kprl::match_range::markdown(&rows, &spec));
     let (near, far, start) = (&r.cells[0], &r.cells[1], &r.start);
     assert_eq!(start.views, 24, "every episode has a start view");
-    assert!(near.views >= 10, "only {} goals with 0.5 m free behind", near.views);
+    assert!(
+        near.views >= 10,
+        "only {} goals with 0.5 m free behind",
+        near.views
+    );
     assert!(
         near.mean_correct > far.mean_correct && far.mean_correct > 3.0 * start.mean_correct,
         "correct matches 0.5 m {:.1}, 1 m {:.1}, start {:.1}: not falling",
