@@ -8,7 +8,12 @@ problems found while decoding messages, and every `/can/frames` message decoded 
 step, and its frames as [t_ns, id, rtr, data hex, sender]). With --truncated the file may lack its summary and
 footer (a killed run): records are streamed until the torn tail.
 
-Exit 3 when the `mcap` package is missing (the caller skips with a message).
+`protobuf` channels (the Foxglove SDK's schemas: images, annotations, pose) are decoded with
+the `protobuf` package from the descriptor in the file's own schema record; `json` channels
+(kprl's messages, and every channel of files written before the SDK schemas, images base64)
+as JSON.
+
+Exit 3 when the `mcap` or `protobuf` package is missing (the caller skips with a message).
 """
 import base64
 import json
@@ -18,9 +23,58 @@ try:
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
     from mcap.records import Channel, Message, Metadata, Schema
-except ImportError:
-    print("python package `mcap` is not installed (pip install mcap)", file=sys.stderr)
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+except ImportError as e:
+    print(f"python packages `mcap` and `protobuf` are needed (pip install mcap protobuf): {e}", file=sys.stderr)
     sys.exit(3)
+
+
+_proto_classes = {}
+
+
+def proto_class(sc):
+    """The message class of a `protobuf` schema record (its data: a FileDescriptorSet)."""
+    if sc.id not in _proto_classes:
+        fds = descriptor_pb2.FileDescriptorSet.FromString(sc.data)
+        pool = descriptor_pool.DescriptorPool()
+        todo = list(fds.file)
+        while todo:  # dependencies first, whatever order the set lists them in
+            added = [fd for fd in todo if all(pool_has(pool, d) for d in fd.dependency)]
+            if not added:
+                raise ValueError(f"schema {sc.name}: unresolved dependencies")
+            for fd in added:
+                pool.Add(fd)
+                todo.remove(fd)
+        _proto_classes[sc.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(sc.name))
+    return _proto_classes[sc.id]
+
+
+def pool_has(pool, name):
+    try:
+        pool.FindFileByName(name)
+        return True
+    except KeyError:
+        return False
+
+
+def body_of(ch, sc, data):
+    """The message as a dict with the fields checked below (JSON and protobuf alike)."""
+    if ch.message_encoding == "json":
+        body = json.loads(data)
+        if "data" in body and isinstance(body["data"], str):
+            body["data"] = base64.b64decode(body["data"])
+        return body
+    if ch.message_encoding != "protobuf" or sc is None or sc.encoding != "protobuf":
+        raise ValueError(f"message encoding {ch.message_encoding!r}")
+    m = proto_class(sc).FromString(data)
+    body = {}
+    if sc.name == "foxglove.RawImage":
+        body = {"encoding": m.encoding, "width": m.width, "height": m.height, "data": m.data}
+    elif sc.name == "foxglove.ImageAnnotations":
+        body = {"points": [{"type": p.type, "n": len(p.points)} for p in m.points]}
+    if hasattr(m, "timestamp"):
+        body["timestamp"] = {"sec": m.timestamp.seconds, "nsec": m.timestamp.nanos}
+    return body
 
 
 def main():
@@ -52,12 +106,12 @@ def main():
         c["first_log_time"] = min(c["first_log_time"], msg.log_time)
         c["last_log_time"] = max(c["last_log_time"], msg.log_time)
         try:
-            body = json.loads(msg.data)
-        except ValueError as e:
-            out["problems"].append(f"{topic} seq {msg.sequence}: not JSON: {e}")
+            body = body_of(ch, sc, msg.data)
+        except Exception as e:
+            out["problems"].append(f"{topic} seq {msg.sequence}: cannot decode ({ch.message_encoding}): {e}")
             return
         if topic in ("/camera/image", "/goal/image"):
-            data = base64.b64decode(body["data"])
+            data = body["data"]
             if body["encoding"] != "rgb8" or len(data) != body["width"] * body["height"] * 3:
                 out["problems"].append(f"{topic} seq {msg.sequence}: bad image")
             ts = body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"]

@@ -120,7 +120,7 @@ fn python_check(path: &Path, truncated: bool) -> Option<Value> {
         skip_unless_required(
             "KPRL_REQUIRE_MCAP",
             &format!(
-                "the Python `mcap` package is not installed ({}); `python3 -m pip install -r scripts/requirements-ci.txt` (CI does)",
+                "the Python `mcap` or `protobuf` package is not installed ({}); `python3 -m pip install -r scripts/requirements-ci.txt` (CI does)",
                 text(&o.stderr).trim()
             ),
         );
@@ -153,6 +153,8 @@ fn recorded_sim_episode_reads_back_with_the_python_mcap_package() {
     println!("python mcap reader: {py}");
     assert_eq!(py["problems"], serde_json::json!([]), "{py}");
     let ch = &py["channels"];
+    // The Foxglove SDK's schemas are protobuf (decoded by check_mcap.py from the file's own
+    // descriptors); kprl's own messages are JSON.
     let expect = [
         ("/episode", "kprl.Episode", 1),
         ("/goal/image", "foxglove.RawImage", 1),
@@ -166,6 +168,7 @@ fn recorded_sim_episode_reads_back_with_the_python_mcap_package() {
         ("/sim/pose", "foxglove.PoseInFrame", steps),
         ("/episode/end", "kprl.EpisodeEnd", 1),
     ];
+    let sdk = |schema: &str| schema.starts_with("foxglove.");
     assert_eq!(
         ch.as_object().unwrap().len(),
         expect.len(),
@@ -174,8 +177,13 @@ fn recorded_sim_episode_reads_back_with_the_python_mcap_package() {
     for (topic, schema, count) in expect {
         let c = &ch[topic];
         assert_eq!(c["schema"], schema, "{topic}: {c}");
-        assert_eq!(c["schema_encoding"], "jsonschema", "{topic}");
-        assert_eq!(c["encoding"], "json", "{topic}");
+        let (schema_encoding, encoding) = if sdk(schema) {
+            ("protobuf", "protobuf")
+        } else {
+            ("jsonschema", "json")
+        };
+        assert_eq!(c["schema_encoding"], schema_encoding, "{topic}");
+        assert_eq!(c["encoding"], encoding, "{topic}");
         assert_eq!(c["count"].as_u64().unwrap(), count, "{topic}: {c}");
         assert_eq!(c["monotonic"], true, "{topic}: log times go backwards");
         // log_time is UNIX time of the capture: inside the run's wall-clock span.
@@ -516,6 +524,46 @@ fn sigkill_mid_episode_leaves_complete_chunks_readable_and_replayable() {
         );
         assert!(n as usize >= ep.steps.len());
     }
+}
+
+/// A recording in the format before the Foxglove SDK schemas (every channel JSON, images
+/// `foxglove.RawImage` as JSON with base64 data), written by kprl-run at d4a0fd2 with
+/// `--extractor builtin:patch --policy builtin:servo --backend sim --episodes 1
+/// --max-steps 2 --seed 3` and a 160x120 camera: it still reads, replays bit for bit and
+/// salvages when its tail is torn.
+#[test]
+fn recordings_from_before_the_sdk_schemas_still_replay_and_salvage() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/recording-json-schemas.mcap");
+    let bytes = std::fs::read(&path).unwrap();
+    let rec = recorder::Recording::from_bytes(&path, &bytes).expect("an old recording reads");
+    assert!(rec.truncated.is_none() && rec.result.is_some());
+    assert_eq!(rec.total_steps(), 2);
+    let ep = &rec.episodes[0];
+    assert_eq!((ep.goal.width, ep.goal.height), (160, 120));
+    assert!(ep.steps.iter().all(|s| s.frame.rgb.len() == 160 * 120 * 3));
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        assert_eq!(m.channel.message_encoding, "json", "{}", m.channel.topic);
+    }
+
+    let o = kprl_run(&["--backend", "replay", "--input", path.to_str().unwrap()]);
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        text(&o.stderr),
+        text(&o.stdout)
+    );
+    assert!(
+        text(&o.stdout).contains("2/2 steps identical"),
+        "{}",
+        text(&o.stdout)
+    );
+
+    // Without its summary and footer (as a killed run leaves it), the chunks still read.
+    let torn = &bytes[..bytes.len() - 300];
+    let rec = recorder::Recording::from_bytes(&path, torn).expect("a torn old recording reads");
+    assert!(rec.truncated.is_some());
+    assert_eq!(rec.total_steps(), 2);
 }
 
 mod alloc {

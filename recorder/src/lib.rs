@@ -1,14 +1,16 @@
 //! kprl recording and replay.
 //!
-//! [`Recorder`] writes a run to an MCAP file that Foxglove opens: camera frames and the goal
-//! image (`foxglove.RawImage`, rgb8, lossless so a replay sees the very same pixels),
-//! keypoints and matches (`foxglove.ImageAnnotations`), the policy's action, logits, fusion
-//! weight, n_match and the loop clock's readings (what a replay needs to take the same
-//! overrun decisions), per-stage latencies, base commands and feedback, raw CAN frames
-//! (`--via-can`: per step, and outside the steps the start-up, a faulting step with the
-//! episode's stop, and the shutdown), the simulator's ground-truth pose, and a `kprl.run`
-//! metadata record (model files and hashes, config, version, seed). Channel list:
-//! [`schema::ALL_CHANNELS`]; the contract with replay: `docs/recording.md`.
+//! [`Recorder`] writes a run to an MCAP file that Foxglove opens. As the Foxglove SDK's
+//! protobuf messages: camera frames and the goal image (`foxglove.RawImage`, rgb8, lossless
+//! so a replay sees the very same pixels), keypoints and matches
+//! (`foxglove.ImageAnnotations`) and the simulator's ground-truth pose
+//! (`foxglove.PoseInFrame`). As JSON: the policy's action, logits, fusion weight, n_match and
+//! the loop clock's readings (what a replay needs to take the same overrun decisions),
+//! per-stage latencies, base commands and feedback, raw CAN frames (`--via-can`: per step,
+//! and outside the steps the start-up, a faulting step with the episode's stop, and the
+//! shutdown). And a `kprl.run` metadata record (model files and hashes, config, version,
+//! seed). Channel list: [`schema::ALL_CHANNELS`]; the contract with replay:
+//! `docs/recording.md`.
 //!
 //! [`Recording`] reads it back; `kprl-run --backend replay` re-runs perception and policy on
 //! the recorded frames and compares.
@@ -22,11 +24,11 @@
 //! [`Recording::open`] (and any linear MCAP reader, or `mcap recover`) reads such a file up
 //! to its torn tail.
 
-pub mod base64;
 #[cfg(feature = "live")]
 pub mod live;
 pub mod read;
 pub mod schema;
+mod sdk;
 pub mod writer;
 
 pub use read::{RecordedEpisode, RecordedStep, Recording};

@@ -14,21 +14,19 @@
 //!   reads slower than the run loses its oldest messages (not counted: the SDK reports it only
 //!   as a `tracing` event; the other clients and the loop are not affected).
 //!
-//! Channels and schemas: the images, annotations and the simulator's pose are the SDK's own
-//! typed schemas (`foxglove.RawImage`, `foxglove.ImageAnnotations`, `foxglove.PoseInFrame`,
-//! protobuf); kprl's own messages (`/policy`, `/latency`, `/base/*`, `/can/frames`,
-//! `/episode*`) are JSON, byte for byte what the recorder writes to the file.
+//! Channels and schemas are the file's (`crate::schema`), message for message: the images,
+//! annotations and the simulator's pose are the SDK's own typed schemas
+//! (`foxglove.RawImage`, `foxglove.ImageAnnotations`, `foxglove.PoseInFrame`, protobuf, built
+//! by the same `crate::sdk` functions); kprl's own messages (`/policy`, `/latency`,
+//! `/base/*`, `/can/frames`, `/episode*`) are JSON, byte for byte what the recorder writes.
 
-use crate::schema::{self, ChannelDef};
+use crate::schema::{self, Body, ChannelDef};
+use crate::sdk;
 use crate::writer::{CanRecord, EpisodeStart, Output, StepSlot};
 use crate::{RecordError, RecordReport, Recorder, RecorderConfig};
-use foxglove::schemas::{
-    points_annotation, Color, ImageAnnotations, Point2, PointsAnnotation, Pose, PoseInFrame,
-    Quaternion, RawImage, TextAnnotation, Timestamp, Vector3,
-};
+use foxglove::schemas::{ImageAnnotations, PoseInFrame, RawImage};
 use foxglove::websocket::{ChannelView, Client, ServerListener};
 use foxglove::{Channel, Context, RawChannel, Schema, WebSocketServer, WebSocketServerHandle};
-use runtime::msg::Frame;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
@@ -106,39 +104,6 @@ impl LiveServer {
     }
 }
 
-fn ts(unix_ns: u64) -> Option<Timestamp> {
-    Some(Timestamp::new(
-        (unix_ns / 1_000_000_000) as u32,
-        (unix_ns % 1_000_000_000) as u32,
-    ))
-}
-
-fn color(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
-    Some(Color { r, g, b, a })
-}
-
-fn points(
-    t: Option<Timestamp>,
-    kind: points_annotation::Type,
-    pts: Vec<Point2>,
-    c: (f64, f64, f64),
-    thickness: f64,
-) -> PointsAnnotation {
-    PointsAnnotation {
-        timestamp: t,
-        r#type: kind as i32,
-        points: pts,
-        outline_color: color(c.0, c.1, c.2, 1.0),
-        outline_colors: vec![],
-        fill_color: color(c.0, c.1, c.2, 1.0),
-        thickness,
-        metadata: vec![],
-    }
-}
-
-const KEYPOINT: (f64, f64, f64) = (1.0, 0.85, 0.1);
-const MATCH: (f64, f64, f64) = (0.1, 1.0, 0.3);
-
 /// The publisher behind the queue.
 struct LiveOutput {
     _ctx: Arc<Context>,
@@ -197,18 +162,6 @@ impl LiveOutput {
         self.count(c.topic);
     }
 
-    fn image(&self, f: &Frame, id: &str, unix_ns: u64) -> RawImage {
-        RawImage {
-            timestamp: ts(unix_ns),
-            frame_id: id.into(),
-            width: f.width,
-            height: f.height,
-            encoding: "rgb8".into(),
-            step: f.width * 3,
-            data: foxglove::bytes::Bytes::copy_from_slice(&f.rgb),
-        }
-    }
-
     fn send_goal(&mut self) {
         let Some((img, ann)) = &self.last_goal else {
             return;
@@ -245,93 +198,19 @@ impl Output for LiveOutput {
         let unix = t + self.unix_offset_ns;
         let (ep, step) = (s.episode, s.record.step);
         if self.camera.has_sinks() {
-            let img = self.image(&s.frame, "camera", unix);
+            let img = sdk::image(&s.frame, "camera", unix);
             self.camera.log_with_time(&img, unix);
             self.count(schema::CAMERA_IMAGE.topic);
         }
         if step == 0 {
-            let kps = s
-                .goal_keypoints
-                .iter()
-                .map(|k| Point2 {
-                    x: k[0] as f64,
-                    y: k[1] as f64,
-                })
-                .collect();
-            let ann = ImageAnnotations {
-                timestamp: ts(unix),
-                points: vec![points(
-                    ts(unix),
-                    points_annotation::Type::Points,
-                    kps,
-                    KEYPOINT,
-                    3.0,
-                )],
-                ..Default::default()
-            };
+            let ann = sdk::goal_annotations(s, unix);
             if let Some(g) = self.last_goal.as_mut() {
                 g.1 = Some(ann);
             }
             self.send_goal();
         }
         if self.camera_ann.has_sinks() {
-            let kps = s
-                .keypoints
-                .iter()
-                .map(|k| Point2 {
-                    x: k[0] as f64,
-                    y: k[1] as f64,
-                })
-                .collect();
-            let lines = s
-                .matches
-                .iter()
-                .flat_map(|m| {
-                    [
-                        Point2 {
-                            x: m[0] as f64,
-                            y: m[1] as f64,
-                        },
-                        Point2 {
-                            x: m[2] as f64,
-                            y: m[3] as f64,
-                        },
-                    ]
-                })
-                .collect();
-            let ann = ImageAnnotations {
-                timestamp: ts(unix),
-                circles: vec![],
-                points: vec![
-                    points(
-                        ts(unix),
-                        points_annotation::Type::Points,
-                        kps,
-                        KEYPOINT,
-                        3.0,
-                    ),
-                    points(
-                        ts(unix),
-                        points_annotation::Type::LineList,
-                        lines,
-                        MATCH,
-                        1.0,
-                    ),
-                ],
-                texts: vec![TextAnnotation {
-                    timestamp: ts(unix),
-                    position: Some(Point2 { x: 2.0, y: 10.0 }),
-                    text: format!(
-                        "ep {ep} step {step}  n_match {}  w_global {:.2}",
-                        s.record.n_match, s.record.w_global
-                    ),
-                    font_size: 9.0,
-                    text_color: color(1.0, 1.0, 1.0, 1.0),
-                    background_color: color(0.0, 0.0, 0.0, 0.6),
-                    metadata: vec![],
-                }],
-                metadata: vec![],
-            };
+            let ann = sdk::camera_annotations(s, unix);
             self.camera_ann.log_with_time(&ann, unix);
             self.count(schema::CAMERA_ANNOTATIONS.topic);
         }
@@ -342,25 +221,7 @@ impl Output for LiveOutput {
         self.json(schema::FEEDBACK, t, &m.feedback);
         if let (Some(p), Some(ch)) = (s.pose, &self.pose) {
             if ch.has_sinks() {
-                let (half_s, half_c) = (p.yaw / 2.0).sin_cos();
-                let msg = PoseInFrame {
-                    timestamp: ts(unix),
-                    frame_id: "map".into(),
-                    pose: Some(Pose {
-                        position: Some(Vector3 {
-                            x: p.x,
-                            y: p.y,
-                            z: 0.0,
-                        }),
-                        orientation: Some(Quaternion {
-                            x: 0.0,
-                            y: 0.0,
-                            z: half_s,
-                            w: half_c,
-                        }),
-                    }),
-                };
-                ch.log_with_time(&msg, unix);
+                ch.log_with_time(&sdk::pose(p, unix), unix);
                 self.count(schema::SIM_POSE.topic);
             }
         }
@@ -390,7 +251,7 @@ impl Output for LiveOutput {
             info: e.info.clone(),
         };
         self.json(schema::EPISODE_START, e.t_ns, &msg);
-        let img = self.image(&e.goal, "goal", e.t_ns + self.unix_offset_ns);
+        let img = sdk::image(&e.goal, "goal", e.t_ns + self.unix_offset_ns);
         self.last_goal = Some((img, None));
         self.send_goal();
     }
@@ -480,13 +341,16 @@ impl Recorder {
             if c.topic == schema::CAN.topic && cfg.can_frames_per_step == 0 && !cfg.can_monitor {
                 continue;
             }
+            let Body::Json(text) = c.body else {
+                unreachable!("{}: kprl's own channels are JSON", c.topic)
+            };
             let ch = ctx
                 .channel_builder(c.topic)
                 .message_encoding("json")
                 .schema(Schema::new(
                     c.schema,
                     "jsonschema",
-                    c.schema_text.as_bytes().to_vec(),
+                    text.as_bytes().to_vec(),
                 ))
                 .build_raw()
                 .map_err(|e| err(format!("{}: {e}", c.topic)))?;

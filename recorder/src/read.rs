@@ -3,9 +3,16 @@
 //!
 //! A file whose writer was killed has no summary or footer; it is read linearly up to the
 //! first incomplete record, and [`Recording::truncated`] says so.
+//!
+//! Images are decoded by their channel's message encoding: `protobuf` (the Foxglove SDK's
+//! `foxglove.RawImage`, what the recorder writes), or `json` (the same schema as JSON with
+//! base64 data, what it wrote before the SDK schemas), so older files replay too.
 
-use crate::schema::{self, CanFramesMsg, EpisodeEndMsg, EpisodeMsg, PolicyMsg, RawImageMsg};
-use crate::{base64, ReadError};
+use crate::schema::{self, CanFramesMsg, EpisodeEndMsg, EpisodeMsg, PolicyMsg};
+use crate::ReadError;
+use foxglove::schemas::RawImage;
+// `Decode` is the SDK's (hidden) counterpart of `Encode` for its own schemas (prost).
+use foxglove::Decode;
 use runtime::msg::{Frame, Instant};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -45,10 +52,22 @@ pub struct Recording {
     pub truncated: Option<String>,
 }
 
-fn frame_of(path: &Path, topic: &str, m: &RawImageMsg) -> Result<Frame, ReadError> {
+/// Decodes a `foxglove.RawImage` of `topic` (protobuf, or JSON in older files) into a frame.
+fn frame_of(path: &Path, topic: &str, encoding: &str, body: &[u8]) -> Result<Frame, ReadError> {
     let bad = |detail: String| ReadError::Corrupt {
         path: path.to_path_buf(),
         detail: format!("{topic}: {detail}"),
+    };
+    let m = match encoding {
+        "protobuf" => RawImage::decode(body).map_err(|e| bad(format!("protobuf: {e}")))?,
+        // Files written before the SDK schemas: the SDK's serde form is the same JSON (bytes
+        // as base64).
+        "json" => serde_json::from_slice(body).map_err(|e| bad(e.to_string()))?,
+        other => {
+            return Err(bad(format!(
+                "message encoding {other:?}, expected \"protobuf\" (or \"json\" in older files)"
+            )))
+        }
     };
     if m.encoding != "rgb8" {
         return Err(bad(format!(
@@ -56,20 +75,19 @@ fn frame_of(path: &Path, topic: &str, m: &RawImageMsg) -> Result<Frame, ReadErro
             m.encoding
         )));
     }
-    let data = base64::decode(&m.data).ok_or_else(|| bad("image data is not base64".into()))?;
     let need = m.width as usize * m.height as usize * 3;
-    if data.len() != need || m.step != m.width * 3 {
+    if m.data.len() != need || m.step != m.width * 3 {
         return Err(bad(format!(
             "{}x{} rgb8 image with {} bytes (step {}), expected {need}",
             m.width,
             m.height,
-            data.len(),
+            m.data.len(),
             m.step
         )));
     }
     let mut f = Frame::new(m.width, m.height);
-    f.rgb.copy_from_slice(&data);
-    f.t_capture = Instant(m.timestamp.as_nanos());
+    f.rgb.copy_from_slice(&m.data);
+    f.t_capture = Instant(m.timestamp.map_or(0, |t| t.total_nanos()));
     Ok(f)
 }
 
@@ -163,12 +181,12 @@ impl Recording {
                     });
                 }
                 t if t == schema::GOAL_IMAGE.topic => {
-                    let m: RawImageMsg = serde_json::from_slice(&msg.data).map_err(parse_err)?;
-                    pending_goal = Some(frame_of(path, topic, &m)?);
+                    let enc = &msg.channel.message_encoding;
+                    pending_goal = Some(frame_of(path, topic, enc, &msg.data)?);
                 }
                 t if t == schema::CAMERA_IMAGE.topic => {
-                    let m: RawImageMsg = serde_json::from_slice(&msg.data).map_err(parse_err)?;
-                    frames.insert(msg.sequence, frame_of(path, topic, &m)?);
+                    let enc = &msg.channel.message_encoding;
+                    frames.insert(msg.sequence, frame_of(path, topic, enc, &msg.data)?);
                 }
                 t if t == schema::POLICY.topic => {
                     let p: PolicyMsg = serde_json::from_slice(&msg.data).map_err(parse_err)?;
@@ -237,4 +255,35 @@ fn flush_steps(
         }
     }
     frames.clear();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foxglove::Encode;
+
+    #[test]
+    fn images_decode_from_sdk_protobuf_and_from_the_older_json() {
+        let path = Path::new("t.mcap");
+        let mut src = Frame::new(2, 1);
+        src.rgb.copy_from_slice(&[0, 1, 2, 3, 4, 5]);
+        let mut body = Vec::new();
+        crate::sdk::image(&src, "camera", 1_000_000_002)
+            .encode(&mut body)
+            .unwrap();
+        let f = frame_of(path, "/camera/image", "protobuf", &body).unwrap();
+        assert_eq!((f.width, f.height, &f.rgb[..]), (2, 1, &src.rgb[..]));
+        assert_eq!(f.t_capture, Instant(1_000_000_002));
+
+        // What the recorder wrote before the SDK schemas (base64 by hand).
+        let old = br#"{"timestamp":{"sec":1,"nsec":2},"frame_id":"camera","width":2,"height":1,"encoding":"rgb8","step":6,"data":"AAECAwQF"}"#;
+        let f = frame_of(path, "/camera/image", "json", old).unwrap();
+        assert_eq!((f.width, f.height, &f.rgb[..]), (2, 1, &src.rgb[..]));
+        assert_eq!(f.t_capture, Instant(1_000_000_002));
+
+        assert!(frame_of(path, "/camera/image", "cdr", &body).is_err());
+        assert!(frame_of(path, "/camera/image", "protobuf", &body[..body.len() - 1]).is_err());
+        let short = br#"{"timestamp":{"sec":1,"nsec":2},"frame_id":"camera","width":2,"height":1,"encoding":"rgb8","step":6,"data":"AAEC"}"#;
+        assert!(frame_of(path, "/camera/image", "json", short).is_err());
+    }
 }

@@ -1,31 +1,79 @@
 //! Channels, schemas and message bodies of a kprl recording.
 //!
-//! Every channel is `json` with a `jsonschema` schema (Foxglove accepts JSON messages with
-//! JSON Schema; bytes are base64 strings, as its schemas declare). Image, annotation and pose
-//! channels use Foxglove's own schema names (`foxglove.RawImage`, `foxglove.ImageAnnotations`,
-//! `foxglove.PoseInFrame`) so its image and 3-D panels show them; the rest are `kprl.*`.
+//! The image, annotation and pose channels carry the Foxglove SDK's own typed schemas
+//! (`foxglove::schemas::{RawImage, ImageAnnotations, PoseInFrame}`): protobuf messages, with
+//! the SDK's descriptor as the MCAP schema (`protobuf` encoding), so Foxglove's image and 3-D
+//! panels show them and images are raw bytes (no base64). kprl's own messages (`kprl.*`) have
+//! no Foxglove schema: they are `json` with the `jsonschema` schemas below.
+//!
+//! Files written before the SDK schemas (kprl 0.1.0 up to the change: every channel `json`,
+//! images base64 in JSON) still read: [`crate::read`] decodes `/camera/image` and
+//! `/goal/image` by the channel's message encoding.
 //!
 //! Every per-step message has the MCAP `sequence` of its step (a counter over the whole run,
 //! from 0) and `log_time` = the step's capture time `t0` on the UNIX clock, so all channels of
 //! one step line up in time and can be joined on `sequence`.
 
+use foxglove::schemas::{ImageAnnotations, PoseInFrame, RawImage};
+use foxglove::Encode;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 
-/// One channel: topic, schema name and JSON Schema text.
+/// How a channel's messages are encoded.
+#[derive(Clone, Copy, Debug)]
+pub enum Body {
+    /// kprl's own message: `json`, with this JSON Schema text (`jsonschema`).
+    Json(&'static str),
+    /// A Foxglove SDK schema: `protobuf`, with the SDK's descriptor (`T::get_schema`).
+    Sdk(fn() -> Option<foxglove::Schema>),
+}
+
+/// One channel: topic, schema name and how its messages are encoded.
 #[derive(Clone, Copy, Debug)]
 pub struct ChannelDef {
     pub topic: &'static str,
     pub schema: &'static str,
-    pub schema_text: &'static str,
+    pub body: Body,
 }
 
-pub const TIME: &str = r#"{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}}"#;
-
-const RAW_IMAGE: &str = r#"{"title":"foxglove.RawImage","description":"A raw image","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"width":{"type":"integer","minimum":0},"height":{"type":"integer","minimum":0},"encoding":{"type":"string"},"step":{"type":"integer","minimum":0},"data":{"type":"string","contentEncoding":"base64"}}}"#;
-
-const IMAGE_ANNOTATIONS: &str = r##"{"title":"foxglove.ImageAnnotations","description":"Array of annotations for a 2D image","type":"object","$defs":{"time":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"color":{"type":"object","properties":{"r":{"type":"number"},"g":{"type":"number"},"b":{"type":"number"},"a":{"type":"number"}}},"point2":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"}}}},"properties":{"circles":{"type":"array","items":{"type":"object","properties":{"timestamp":{"$ref":"#/$defs/time"},"position":{"$ref":"#/$defs/point2"},"diameter":{"type":"number"},"thickness":{"type":"number"},"fill_color":{"$ref":"#/$defs/color"},"outline_color":{"$ref":"#/$defs/color"}}}},"points":{"type":"array","items":{"type":"object","properties":{"timestamp":{"$ref":"#/$defs/time"},"type":{"type":"integer","description":"0 UNKNOWN, 1 POINTS, 2 LINE_LOOP, 3 LINE_STRIP, 4 LINE_LIST"},"points":{"type":"array","items":{"$ref":"#/$defs/point2"}},"outline_color":{"$ref":"#/$defs/color"},"outline_colors":{"type":"array","items":{"$ref":"#/$defs/color"}},"fill_color":{"$ref":"#/$defs/color"},"thickness":{"type":"number"}}}},"texts":{"type":"array","items":{"type":"object","properties":{"timestamp":{"$ref":"#/$defs/time"},"position":{"$ref":"#/$defs/point2"},"text":{"type":"string"},"font_size":{"type":"number"},"text_color":{"$ref":"#/$defs/color"},"background_color":{"$ref":"#/$defs/color"}}}}}}"##;
-
-const POSE_IN_FRAME: &str = r#"{"title":"foxglove.PoseInFrame","description":"A timestamped pose for an object or reference frame in 3D space","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"pose":{"type":"object","properties":{"position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}"#;
+impl ChannelDef {
+    const fn json(topic: &'static str, schema: &'static str, text: &'static str) -> Self {
+        ChannelDef {
+            topic,
+            schema,
+            body: Body::Json(text),
+        }
+    }
+    const fn sdk<T: Encode>(topic: &'static str, schema: &'static str) -> Self {
+        ChannelDef {
+            topic,
+            schema,
+            body: Body::Sdk(T::get_schema),
+        }
+    }
+    /// The MCAP message encoding (`json` or `protobuf`).
+    pub fn message_encoding(&self) -> &'static str {
+        match self.body {
+            Body::Json(_) => "json",
+            Body::Sdk(_) => "protobuf",
+        }
+    }
+    /// The MCAP schema record: name, encoding (`jsonschema` or `protobuf`) and data (the
+    /// JSON Schema text or the SDK's serialized `FileDescriptorSet`).
+    pub fn mcap_schema(&self) -> (String, String, Cow<'static, [u8]>) {
+        match self.body {
+            Body::Json(text) => (
+                self.schema.into(),
+                "jsonschema".into(),
+                Cow::Borrowed(text.as_bytes()),
+            ),
+            Body::Sdk(get) => {
+                let s = get().expect("the SDK's schemas all have a schema");
+                (s.name, s.encoding, s.data)
+            }
+        }
+    }
+}
 
 const POLICY_STEP: &str = r#"{"title":"kprl.PolicyStep","type":"object","properties":{"episode":{"type":"integer"},"step":{"type":"integer"},"t0_ns":{"type":"integer","description":"capture time on the loop clock"},"action":{"type":"string","enum":["forward","left","right"],"description":"action the loop chose from the logits: greedy, or sampled with control.action_selection = sample (issued or not: see /base/command)"},"logits":{"type":"array","items":{"type":"number"},"minItems":3,"maxItems":3},"value":{"type":"number"},"n_match":{"type":"integer"},"w_global":{"type":["number","null"],"description":"fusion weight of the global branch"},"outcome":{"type":"string","enum":["moved","skipped","arrived"]},"clock_ns":{"type":["array","null"],"items":{"type":"integer"},"minItems":5,"maxItems":5,"description":"the loop clock's readings t0..t4 (capture start, capture end, extraction end, matching end, policy end): replay feeds them back so each step takes the same overrun decision"}}}"#;
 
@@ -41,66 +89,24 @@ const EPISODE: &str = r#"{"title":"kprl.Episode","type":"object","properties":{"
 
 const EPISODE_END: &str = r#"{"title":"kprl.EpisodeEnd","type":"object","properties":{"index":{"type":"integer"},"steps":{"type":"integer"},"arrived":{"type":"boolean"},"success":{"type":["boolean","null"]},"spl":{"type":["number","null"]},"fault":{"type":["string","null"]}}}"#;
 
-pub const CAMERA_IMAGE: ChannelDef = ChannelDef {
-    topic: "/camera/image",
-    schema: "foxglove.RawImage",
-    schema_text: RAW_IMAGE,
-};
-pub const CAMERA_ANNOTATIONS: ChannelDef = ChannelDef {
-    topic: "/camera/annotations",
-    schema: "foxglove.ImageAnnotations",
-    schema_text: IMAGE_ANNOTATIONS,
-};
-pub const GOAL_IMAGE: ChannelDef = ChannelDef {
-    topic: "/goal/image",
-    schema: "foxglove.RawImage",
-    schema_text: RAW_IMAGE,
-};
-pub const GOAL_ANNOTATIONS: ChannelDef = ChannelDef {
-    topic: "/goal/annotations",
-    schema: "foxglove.ImageAnnotations",
-    schema_text: IMAGE_ANNOTATIONS,
-};
-pub const POLICY: ChannelDef = ChannelDef {
-    topic: "/policy",
-    schema: "kprl.PolicyStep",
-    schema_text: POLICY_STEP,
-};
-pub const LATENCY: ChannelDef = ChannelDef {
-    topic: "/latency",
-    schema: "kprl.StageLatency",
-    schema_text: STAGE_LATENCY,
-};
-pub const COMMAND: ChannelDef = ChannelDef {
-    topic: "/base/command",
-    schema: "kprl.BaseCommand",
-    schema_text: BASE_COMMAND,
-};
-pub const FEEDBACK: ChannelDef = ChannelDef {
-    topic: "/base/feedback",
-    schema: "kprl.BaseFeedback",
-    schema_text: BASE_FEEDBACK,
-};
-pub const SIM_POSE: ChannelDef = ChannelDef {
-    topic: "/sim/pose",
-    schema: "foxglove.PoseInFrame",
-    schema_text: POSE_IN_FRAME,
-};
-pub const CAN: ChannelDef = ChannelDef {
-    topic: "/can/frames",
-    schema: "kprl.CanFrames",
-    schema_text: CAN_FRAMES,
-};
-pub const EPISODE_START: ChannelDef = ChannelDef {
-    topic: "/episode",
-    schema: "kprl.Episode",
-    schema_text: EPISODE,
-};
-pub const EPISODE_RESULT: ChannelDef = ChannelDef {
-    topic: "/episode/end",
-    schema: "kprl.EpisodeEnd",
-    schema_text: EPISODE_END,
-};
+pub const CAMERA_IMAGE: ChannelDef =
+    ChannelDef::sdk::<RawImage>("/camera/image", "foxglove.RawImage");
+pub const CAMERA_ANNOTATIONS: ChannelDef =
+    ChannelDef::sdk::<ImageAnnotations>("/camera/annotations", "foxglove.ImageAnnotations");
+pub const GOAL_IMAGE: ChannelDef = ChannelDef::sdk::<RawImage>("/goal/image", "foxglove.RawImage");
+pub const GOAL_ANNOTATIONS: ChannelDef =
+    ChannelDef::sdk::<ImageAnnotations>("/goal/annotations", "foxglove.ImageAnnotations");
+pub const POLICY: ChannelDef = ChannelDef::json("/policy", "kprl.PolicyStep", POLICY_STEP);
+pub const LATENCY: ChannelDef = ChannelDef::json("/latency", "kprl.StageLatency", STAGE_LATENCY);
+pub const COMMAND: ChannelDef = ChannelDef::json("/base/command", "kprl.BaseCommand", BASE_COMMAND);
+pub const FEEDBACK: ChannelDef =
+    ChannelDef::json("/base/feedback", "kprl.BaseFeedback", BASE_FEEDBACK);
+pub const SIM_POSE: ChannelDef =
+    ChannelDef::sdk::<PoseInFrame>("/sim/pose", "foxglove.PoseInFrame");
+pub const CAN: ChannelDef = ChannelDef::json("/can/frames", "kprl.CanFrames", CAN_FRAMES);
+pub const EPISODE_START: ChannelDef = ChannelDef::json("/episode", "kprl.Episode", EPISODE);
+pub const EPISODE_RESULT: ChannelDef =
+    ChannelDef::json("/episode/end", "kprl.EpisodeEnd", EPISODE_END);
 
 /// Every channel, in registration order.
 pub const ALL_CHANNELS: [ChannelDef; 12] = [
@@ -122,37 +128,6 @@ pub const ALL_CHANNELS: [ChannelDef; 12] = [
 pub const METADATA_RUN: &str = "kprl.run";
 /// Name of the metadata record written by a clean finish (counts and drops).
 pub const METADATA_RESULT: &str = "kprl.recording";
-
-/// Foxglove `time`.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Time {
-    pub sec: u64,
-    pub nsec: u32,
-}
-
-impl Time {
-    pub fn from_nanos(ns: u64) -> Self {
-        Time {
-            sec: ns / 1_000_000_000,
-            nsec: (ns % 1_000_000_000) as u32,
-        }
-    }
-    pub fn as_nanos(self) -> u64 {
-        self.sec * 1_000_000_000 + self.nsec as u64
-    }
-}
-
-/// `foxglove.RawImage` as read back (written from borrowed buffers in `writer`).
-#[derive(Clone, Debug, Deserialize)]
-pub struct RawImageMsg {
-    pub timestamp: Time,
-    pub frame_id: String,
-    pub width: u32,
-    pub height: u32,
-    pub encoding: String,
-    pub step: u32,
-    pub data: String,
-}
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PolicyMsg {
@@ -265,15 +240,25 @@ mod tests {
     use super::*;
 
     #[test]
-    fn schemas_are_json_and_topics_unique() {
+    fn schemas_parse_and_topics_are_unique() {
         let mut topics = std::collections::BTreeSet::new();
         for c in ALL_CHANNELS {
-            let v: serde_json::Value =
-                serde_json::from_str(c.schema_text).unwrap_or_else(|e| panic!("{}: {e}", c.schema));
-            assert_eq!(v["title"], c.schema, "{}", c.topic);
+            let (name, encoding, data) = c.mcap_schema();
+            assert_eq!(name, c.schema, "{}", c.topic);
+            match c.body {
+                Body::Json(_) => {
+                    assert_eq!(encoding, "jsonschema");
+                    let v: serde_json::Value = serde_json::from_slice(&data)
+                        .unwrap_or_else(|e| panic!("{}: {e}", c.schema));
+                    assert_eq!(v["title"], c.schema, "{}", c.topic);
+                }
+                Body::Sdk(_) => {
+                    assert_eq!(encoding, "protobuf", "{}", c.topic);
+                    assert!(c.schema.starts_with("foxglove.") && !data.is_empty());
+                }
+            }
             assert!(topics.insert(c.topic));
         }
-        let _: serde_json::Value = serde_json::from_str(TIME).unwrap();
     }
 
     #[test]

@@ -13,9 +13,9 @@
 //!   completed chunks are readable (see the crate docs for the exact guarantee).
 //! - A write error stops writing (the run goes on); it is reported by [`Recorder::finish`].
 
-use crate::base64;
-use crate::schema::{self, ChannelDef, Time};
-use crate::RecordError;
+use crate::schema::{self, ChannelDef};
+use crate::{sdk, RecordError};
+use foxglove::Encode;
 use heapless::Vec as HVec;
 use runtime::control::{StepOutcome, StepView};
 use runtime::features::MAX_KEYPOINTS;
@@ -283,11 +283,10 @@ impl Recorder {
             {
                 continue;
             }
-            let sid = w
-                .add_schema(c.schema, "jsonschema", c.schema_text.as_bytes())
-                .map_err(mcap_err)?;
+            let (name, encoding, data) = c.mcap_schema();
+            let sid = w.add_schema(&name, &encoding, &data).map_err(mcap_err)?;
             let cid = w
-                .add_channel(sid, c.topic, "json", &BTreeMap::new())
+                .add_channel(sid, c.topic, c.message_encoding(), &BTreeMap::new())
                 .map_err(mcap_err)?;
             ids.insert(c.topic, cid);
         }
@@ -535,89 +534,9 @@ struct WriterState {
     path: PathBuf,
     unix_offset_ns: u64,
     buf: Vec<u8>,
-    b64: String,
     counts: BTreeMap<String, u64>,
     steps: u64,
     error: Option<String>,
-}
-
-#[derive(Serialize)]
-struct RawImageOut<'a> {
-    timestamp: Time,
-    frame_id: &'a str,
-    width: u32,
-    height: u32,
-    encoding: &'a str,
-    step: u32,
-    data: &'a str,
-}
-
-#[derive(Serialize, Clone, Copy)]
-struct Color {
-    r: f32,
-    g: f32,
-    b: f32,
-    a: f32,
-}
-
-#[derive(Serialize, Clone, Copy)]
-struct P2 {
-    x: f32,
-    y: f32,
-}
-
-#[derive(Serialize)]
-struct PointsAnn {
-    timestamp: Time,
-    #[serde(rename = "type")]
-    kind: u8,
-    points: Vec<P2>,
-    outline_color: Color,
-    outline_colors: [Color; 0],
-    fill_color: Color,
-    thickness: f32,
-}
-
-#[derive(Serialize)]
-struct TextAnn {
-    timestamp: Time,
-    position: P2,
-    text: String,
-    font_size: f32,
-    text_color: Color,
-    background_color: Color,
-}
-
-#[derive(Serialize)]
-struct Annotations {
-    circles: [u8; 0],
-    points: Vec<PointsAnn>,
-    texts: Vec<TextAnn>,
-}
-
-const KEYPOINT_COLOR: Color = Color {
-    r: 1.0,
-    g: 0.85,
-    b: 0.1,
-    a: 1.0,
-};
-const MATCH_COLOR: Color = Color {
-    r: 0.1,
-    g: 1.0,
-    b: 0.3,
-    a: 1.0,
-};
-
-fn points(t: Time, kind: u8, pts: Vec<P2>, color: Color, thickness: f32) -> PointsAnn {
-    PointsAnn {
-        timestamp: t,
-        kind,
-        points: pts,
-        outline_color: color,
-        outline_colors: [],
-        fill_color: color,
-        thickness,
-    }
 }
 
 fn outcome_name(o: StepOutcome) -> &'static str {
@@ -641,7 +560,6 @@ impl WriterState {
             path,
             unix_offset_ns,
             buf: Vec::with_capacity(1 << 18),
-            b64: String::with_capacity(1 << 18),
             counts: BTreeMap::new(),
             steps: 0,
             error: None,
@@ -684,85 +602,33 @@ impl WriterState {
         self.emit(c, sequence, t_ns);
     }
 
-    fn image(&mut self, c: ChannelDef, sequence: u32, t_ns: u64, frame: &Frame, id: &str) {
-        self.b64.clear();
-        base64::encode_into(&frame.rgb, &mut self.b64);
-        let msg = RawImageOut {
-            timestamp: Time::from_nanos(t_ns + self.unix_offset_ns),
-            frame_id: id,
-            width: frame.width,
-            height: frame.height,
-            encoding: "rgb8",
-            step: frame.width * 3,
-            data: &self.b64,
-        };
+    /// Writes a Foxglove SDK message (protobuf) to `c`.
+    fn sdk<T: Encode>(&mut self, c: ChannelDef, sequence: u32, t_ns: u64, msg: &T) {
         self.buf.clear();
-        if let Err(e) = serde_json::to_writer(&mut self.buf, &msg) {
+        if let Err(e) = msg.encode(&mut self.buf) {
             self.fail(format!("{}: encoding: {e}", c.topic));
             return;
         }
         self.emit(c, sequence, t_ns);
     }
 
+    fn image(&mut self, c: ChannelDef, sequence: u32, t_ns: u64, frame: &Frame, id: &str) {
+        let img = sdk::image(frame, id, t_ns + self.unix_offset_ns);
+        self.sdk(c, sequence, t_ns, &img);
+    }
+
     fn step(&mut self, s: &StepSlot) {
         let t = s.record.t0.as_nanos();
-        let ts = Time::from_nanos(t + self.unix_offset_ns);
+        let unix = t + self.unix_offset_ns;
         let (seq, ep, step) = (s.sequence, s.episode, s.record.step);
         self.image(schema::CAMERA_IMAGE, seq, t, &s.frame, "camera");
         if s.record.step == 0 {
             // The goal's keypoints are known once the loop extracted them (step 0).
-            let kps = s
-                .goal_keypoints
-                .iter()
-                .map(|k| P2 { x: k[0], y: k[1] })
-                .collect();
-            let ann = Annotations {
-                circles: [],
-                points: vec![points(ts, 1, kps, KEYPOINT_COLOR, 3.0)],
-                texts: vec![],
-            };
-            self.json(schema::GOAL_ANNOTATIONS, seq, t, &ann);
+            let ann = sdk::goal_annotations(s, unix);
+            self.sdk(schema::GOAL_ANNOTATIONS, seq, t, &ann);
         }
-
-        let kps = s
-            .keypoints
-            .iter()
-            .map(|k| P2 { x: k[0], y: k[1] })
-            .collect();
-        let lines = s
-            .matches
-            .iter()
-            .flat_map(|m| [P2 { x: m[0], y: m[1] }, P2 { x: m[2], y: m[3] }])
-            .collect();
-        let ann = Annotations {
-            circles: [],
-            points: vec![
-                points(ts, 1, kps, KEYPOINT_COLOR, 3.0),
-                points(ts, 4, lines, MATCH_COLOR, 1.0),
-            ],
-            texts: vec![TextAnn {
-                timestamp: ts,
-                position: P2 { x: 2.0, y: 10.0 },
-                text: format!(
-                    "ep {ep} step {step}  n_match {}  w_global {:.2}",
-                    s.record.n_match, s.record.w_global
-                ),
-                font_size: 9.0,
-                text_color: Color {
-                    r: 1.0,
-                    g: 1.0,
-                    b: 1.0,
-                    a: 1.0,
-                },
-                background_color: Color {
-                    r: 0.0,
-                    g: 0.0,
-                    b: 0.0,
-                    a: 0.6,
-                },
-            }],
-        };
-        self.json(schema::CAMERA_ANNOTATIONS, seq, t, &ann);
+        let ann = sdk::camera_annotations(s, unix);
+        self.sdk(schema::CAMERA_ANNOTATIONS, seq, t, &ann);
 
         let m = step_messages(s);
         self.json(schema::POLICY, seq, t, &m.policy);
@@ -771,16 +637,7 @@ impl WriterState {
         self.json(schema::FEEDBACK, seq, t, &m.feedback);
 
         if let Some(p) = s.pose {
-            let (half_s, half_c) = (p.yaw / 2.0).sin_cos();
-            let pose = serde_json::json!({
-                "timestamp": ts,
-                "frame_id": "map",
-                "pose": {
-                    "position": {"x": p.x, "y": p.y, "z": 0.0},
-                    "orientation": {"x": 0.0, "y": 0.0, "z": half_s, "w": half_c},
-                },
-            });
-            self.json(schema::SIM_POSE, seq, t, &pose);
+            self.sdk(schema::SIM_POSE, seq, t, &sdk::pose(p, unix));
         }
 
         if s.can.capacity() > 0 {
