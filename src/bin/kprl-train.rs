@@ -208,7 +208,7 @@ struct TrainArgs {
     max_steps: u32,
     /// Geodesic start distance of the training episodes, MIN,MAX metres (a curriculum
     /// stage; the task's, and every evaluation's, is 1.5,5).
-    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [1.5, 5.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = [1.5, 5.0])]
     start_distance: Vec<f64>,
     #[arg(long, default_value_t = 0.01)]
     ent_coef: f32,
