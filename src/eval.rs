@@ -38,9 +38,10 @@ impl Arrival {
             Arrival::Oracle => "oracle".to_string(),
             Arrival::SelfStop(rule) => format!("self-stop ({})", rule.describe()),
             Arrival::PoseEstimate => format!(
-                "self-stop (PBVS estimate within {} m and {} deg)",
+                "self-stop (PBVS estimate within {} m and {} deg, >= {} inliers)",
                 pbvs::PbvsConfig::DEFAULT_STOP_RADIUS_M,
-                pbvs::PbvsConfig::DEFAULT_STOP_YAW_DEG
+                pbvs::PbvsConfig::DEFAULT_STOP_YAW_DEG,
+                pbvs::PbvsConfig::DEFAULT_STOP_MIN_INLIERS
             ),
         }
     }

@@ -13,6 +13,8 @@
 //!
 //! - `builtin:pbvs:min_inliers=N`: the pose RANSAC's consensus minimum instead of the
 //!   policy's default (`pbvs::PbvsConfig::new`).
+//! - `builtin:pbvs:stop_inliers=N`: the inliers a measured pose needs for a self-decided
+//!   stop (`pbvs::PbvsConfig::stop_min_inliers`).
 //!
 //! Options combine with commas: `builtin:pbvs:corr=oracle,depth_noise=0.05`.
 
@@ -33,6 +35,8 @@ pub struct PbvsSpec {
     pub depth_noise: f64,
     /// The pose RANSAC's minimum consensus, when not the policy's default.
     pub min_inliers: Option<usize>,
+    /// Inliers a self-decided stop needs, when not the policy's default.
+    pub stop_inliers: Option<usize>,
 }
 
 /// `Some` for a `builtin:pbvs...` policy name, `None` for any other name.
@@ -60,21 +64,25 @@ pub fn parse_pbvs(name: &str) -> Result<Option<PbvsSpec>> {
                 }
                 spec.depth_noise = s;
             }
-            Some(("min_inliers", v)) => {
+            Some((key @ ("min_inliers" | "stop_inliers"), v)) => {
                 let n: usize = v
                     .parse()
-                    .with_context(|| format!("policy {name:?}: min_inliers = {v:?}"))?;
+                    .with_context(|| format!("policy {name:?}: {key} = {v:?}"))?;
                 if !(3..=runtime::features::MAX_KEYPOINTS).contains(&n) {
                     bail!(
-                        "policy {name:?}: min_inliers must be in 3..={}, got {n}",
+                        "policy {name:?}: {key} must be in 3..={}, got {n}",
                         runtime::features::MAX_KEYPOINTS
                     );
                 }
-                spec.min_inliers = Some(n);
+                if key == "min_inliers" {
+                    spec.min_inliers = Some(n);
+                } else {
+                    spec.stop_inliers = Some(n);
+                }
             }
             _ => bail!(
                 "policy {name:?}: unknown option {kv:?} (use corr=oracle, corr=matches, \
-                 depth_noise=S, min_inliers=N)"
+                 depth_noise=S, min_inliers=N, stop_inliers=N)"
             ),
         }
     }
@@ -208,6 +216,9 @@ pub fn build_pbvs(
         cfg.ransac.min_inliers = n;
         cfg.min_matches = cfg.min_matches.max(n);
     }
+    if let Some(n) = spec.stop_inliers {
+        cfg.stop_min_inliers = n;
+    }
     if spec.oracle_correspondences {
         let oracle = OracleCorrespondences::new(width, height);
         let (p, h) = PbvsPolicy::with_source(cfg, Box::new(oracle.clone()));
@@ -295,6 +306,8 @@ mod tests {
         );
         let s = parse_pbvs("builtin:pbvs:min_inliers=12").unwrap().unwrap();
         assert_eq!(s.min_inliers, Some(12));
+        let s = parse_pbvs("builtin:pbvs:stop_inliers=30").unwrap().unwrap();
+        assert_eq!((s.min_inliers, s.stop_inliers), (None, Some(30)));
         let s = parse_pbvs("builtin:pbvs:corr=oracle,depth_noise=0.2")
             .unwrap()
             .unwrap();

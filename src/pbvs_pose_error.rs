@@ -185,6 +185,7 @@ pub fn pose_error(
                 oracle_correspondences,
                 depth_noise,
                 min_inliers: None,
+                stop_inliers: None,
             };
             let (policy, handle, oracle) = build_pbvs(&ps, &sim);
             let lp = ControlLoop::new(

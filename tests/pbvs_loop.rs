@@ -54,6 +54,7 @@ fn oracle_correspondences_give_the_true_relative_pose() {
         oracle_correspondences: true,
         depth_noise: 0.0,
         min_inliers: None,
+        stop_inliers: None,
     };
     let (policy, handle, oracle) = build_pbvs(&spec, &sim);
     let oracle = oracle.unwrap();
@@ -125,6 +126,7 @@ fn pbvs_steps_do_not_allocate_after_warm_up() {
             oracle_correspondences,
             depth_noise: 0.0,
             min_inliers: None,
+            stop_inliers: None,
         };
         let (policy, handle, oracle) = build_pbvs(&spec, &sim);
         let mut lp = ControlLoop::new(
@@ -225,7 +227,7 @@ fn evaluation_rows_of_pbvs_record_tracking_and_overlap() {
         "{md}"
     );
     assert!(
-        md.contains("self-stop (PBVS estimate within 0.75 m and 15 deg)"),
+        md.contains("self-stop (PBVS estimate within 0.75 m and 15 deg, >= 40 inliers)"),
         "{md}"
     );
     // The pose-estimate arrival needs a PBVS policy.

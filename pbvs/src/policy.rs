@@ -72,6 +72,10 @@ pub struct PbvsConfig {
     /// Self-decided stopping: the estimate within this distance and yaw of the goal.
     pub stop_radius_m: f64,
     pub stop_yaw_deg: f64,
+    /// Self-decided stopping also needs this many RANSAC inliers in this step's pose: the
+    /// matcher's wrong matches can agree on a small consensus anywhere, and a stop cannot
+    /// be undone.
+    pub stop_min_inliers: usize,
     /// Goal depths outside this range are unusable (no return, or implausible).
     pub min_depth_m: f32,
     pub max_depth_m: f32,
@@ -85,6 +89,12 @@ pub struct PbvsConfig {
 impl PbvsConfig {
     /// Default [`PbvsConfig::stop_radius_m`]: inside the task's 1 m success radius.
     pub const DEFAULT_STOP_RADIUS_M: f64 = 0.75;
+    /// Default [`PbvsConfig::stop_min_inliers`], chosen on the first 60 val episodes with the
+    /// default matcher (K = 256, cosine 0.82): self-stop SR 0.033 / 0.100 / 0.267 / 0.350 /
+    /// 0.350 / 0.300 / 0.167 at 5 / 10 / 20 / 40 / 60 / 80 / 120, SPL 0.200 at 40 and 0.186
+    /// at 60 (`kprl-eval --episodes models/eval/val_episodes.json --limit 60 --arrival
+    /// self-stop --algo "PBVS s40=builtin:pbvs:stop_inliers=40"`, one row per value).
+    pub const DEFAULT_STOP_MIN_INLIERS: usize = 40;
     /// Default [`PbvsConfig::stop_yaw_deg`]: inside the task's 20 deg.
     pub const DEFAULT_STOP_YAW_DEG: f64 = 15.0;
 
@@ -104,6 +114,7 @@ impl PbvsConfig {
             heading_tol_deg: 8.0,
             stop_radius_m: Self::DEFAULT_STOP_RADIUS_M,
             stop_yaw_deg: Self::DEFAULT_STOP_YAW_DEG,
+            stop_min_inliers: Self::DEFAULT_STOP_MIN_INLIERS,
             min_depth_m: 0.05,
             max_depth_m: 50.0,
             odometry: Action::ALL.map(|a| {
@@ -444,8 +455,9 @@ impl Policy for PbvsPolicy {
         self.status.usable = usable;
         self.status.inliers = measured.map_or(0, |e| e.inliers);
         // Stop only on a pose measured this step: a dead-reckoned estimate drifts.
-        self.status.in_stop_region =
-            mode == Mode::Measured && self.estimate.is_some_and(|p| self.in_stop_region(&p));
+        self.status.in_stop_region = mode == Mode::Measured
+            && self.status.inliers >= self.cfg.stop_min_inliers
+            && self.estimate.is_some_and(|p| self.in_stop_region(&p));
         lock(&self.shared).status = self.status;
         *out = PolicyOutput {
             logits: [UNCHOSEN_LOGIT; Action::COUNT],
@@ -599,6 +611,18 @@ mod tests {
         q.step(&input(&matches_for(near, &cfg)), &mut out).unwrap();
         assert_eq!(qh.status().mode, Mode::Measured);
         assert!(qh.status().in_stop_region, "{:?}", qh.status());
+        // The same measurement with a stop threshold above its inliers: tracked, no stop.
+        let strict = PbvsConfig {
+            stop_min_inliers: qh.status().inliers + 1,
+            ..cfg
+        };
+        let (mut r, rh) = PbvsPolicy::new(strict);
+        rh.set_goal_depth(&depth).unwrap();
+        r.reset();
+        r.step(&input(&matches_for(near, &strict)), &mut out)
+            .unwrap();
+        assert_eq!(rh.status().mode, Mode::Measured);
+        assert!(!rh.status().in_stop_region, "{:?}", rh.status());
         q.step(&input(&empty), &mut out).unwrap();
         assert_eq!(qh.status().mode, Mode::Held);
         assert!(!qh.status().in_stop_region, "{:?}", qh.status());
