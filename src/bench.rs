@@ -85,6 +85,9 @@ impl<D: DriveBase> DriveBase for TimedBase<D> {
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
         self.inner.poll_motion(now)
     }
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        self.inner.keep_alive(now)
+    }
     fn stop(&mut self) -> Result<(), HalError> {
         self.inner.stop()
     }
@@ -113,6 +116,12 @@ impl DriveBase for BenchBase {
         match self {
             BenchBase::Direct(b) => b.poll_motion(now),
             BenchBase::ViaCan(b) => b.poll_motion(now),
+        }
+    }
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        match self {
+            BenchBase::Direct(b) => b.keep_alive(now),
+            BenchBase::ViaCan(b) => b.keep_alive(now),
         }
     }
     fn stop(&mut self) -> Result<(), HalError> {

@@ -527,6 +527,11 @@ impl DriveBase for ViaCanBase {
         r
     }
 
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        self.restart_after_bus_off(now);
+        self.drive.keep_alive(now)
+    }
+
     fn status(&mut self) -> BaseStatus {
         self.drive.status()
     }
@@ -675,6 +680,10 @@ impl DriveBase for RemoteCanBase {
                 Ok(Some(self.sim.step_measured(action, dx, wheels.yaw_rad)))
             }
         }
+    }
+
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        self.base.keep_alive(now)
     }
 
     fn stop(&mut self) -> Result<(), HalError> {

@@ -121,6 +121,8 @@ enum ExtractFault {
     Error,
     /// Step `K`'s extraction takes this long (advances the loop clock).
     Slow(Duration),
+    /// Every step's extraction takes this long (the loop clock; nothing detected).
+    SlowEvery(Duration),
 }
 
 /// Extractor hook around the placeholder; call 0 is the goal image, call `K` is step `K`.
@@ -138,6 +140,10 @@ impl ExtractHook for ExtractFaults {
         frame: &Frame,
         out: &mut Features,
     ) -> Result<(), PerceptionError> {
+        if let (Some(ExtractFault::SlowEvery(d)), true) = (self.fault, n > 0) {
+            self.probe.clock.advance(d);
+            return inner.extract(frame, out);
+        }
         if n == K {
             match self.fault {
                 Some(ExtractFault::Error) => {
@@ -152,7 +158,7 @@ impl ExtractHook for ExtractFaults {
                     self.probe.detect();
                     return r;
                 }
-                None => {}
+                Some(ExtractFault::SlowEvery(_)) | None => {}
             }
         }
         inner.extract(frame, out)
@@ -233,6 +239,9 @@ impl DriveBase for TapBase {
             self.probe.disc_after_stop.set(Some(st.tx_discarded));
         }
         r
+    }
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        self.inner.keep_alive(now)
     }
     fn status(&mut self) -> BaseStatus {
         self.inner.status()
@@ -785,6 +794,73 @@ fn panic_mid_motion_drop_guard_stop_and_idle_reach_the_wire() {
 }
 
 /// All faults in one table (runs each scenario again, sequentially, for the report).
+/// A loop that is alive but late on every step (extraction L + 5 ms, `overrun_policy =
+/// skip`) issues no command for 40 steps (1 s of bus time, four times the drives' 250 ms
+/// watchdog): it keeps the drives fed at rest (`DriveBase::keep_alive`), so the episode
+/// ends at its step limit with both axes in closed loop and no watchdog error, every step
+/// skipped and only zero setpoints on the wire. Without the keep-alive the drives' watchdog
+/// expired after about 12 skipped steps (`kprl-bench loop` on a machine loaded 4x: "drive
+/// fault on left axis: error bits 0x01000000").
+#[test]
+fn a_loop_late_on_every_step_keeps_the_drives_fed_and_never_moves() {
+    let cfg = LoopConfig {
+        max_steps: 40,
+        ..loop_cfg(OverrunPolicy::Skip)
+    };
+    let slow = cfg.latency + Duration::from_millis(5);
+    let Rig {
+        mut lp,
+        goal,
+        probe,
+        host,
+        ..
+    } = rig(
+        Faults {
+            extract: Some(ExtractFault::SlowEvery(slow)),
+            ..Faults::default()
+        },
+        cfg,
+    );
+    let t0 = probe.bus.now();
+    let report = lp
+        .run_episode(&goal, &mut NeverArrive)
+        .expect("a late loop is not a fault");
+    assert_eq!(report.skipped, 40, "{report:?}");
+    assert_eq!(lp.stats.commands, 0);
+    // The nodes run on to the loop's time (the rig moves the bus only when the base is
+    // called): a gap in what the host sent shows up as a watchdog error here.
+    let end = lp.clock.now();
+    lp.base.inner.drive.advance_to(end);
+    let span = probe.bus.now().saturating_since(t0);
+    assert!(
+        span >= Duration::from_millis(900),
+        "bus time covered {span:?}"
+    );
+    let pair = &lp.base.inner.drive.pair;
+    for (name, node) in [("left", &pair.left), ("right", &pair.right)] {
+        assert_eq!(node.axis_error(), 0, "{name} axis error bits");
+        assert_eq!(
+            node.axis_state(),
+            axis_state::CLOSED_LOOP_CONTROL as u8,
+            "{name} axis left closed loop"
+        );
+        assert!(node.watchdog().is_some(), "{name}: drive watchdog not on");
+    }
+    let wire: Vec<drivers::CanFrame> = probe
+        .bus
+        .take_log()
+        .into_iter()
+        .filter(|(p, _)| *p == host)
+        .map(|(_, f)| f)
+        .collect();
+    let sp = host_setpoints(&wire);
+    assert!(sp.len() >= 2 * 30, "only {} keep-alive setpoints", sp.len());
+    assert!(
+        sp.iter().all(|&(_, _, v)| v == 0.0),
+        "a non-zero setpoint: {sp:?}"
+    );
+}
+
 #[test]
 fn reaction_time_table() {
     let rows = vec![

@@ -77,6 +77,9 @@ impl<D: DriveBase> DriveBase for SpyBase<D> {
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
         self.inner.poll_motion(now)
     }
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        self.inner.keep_alive(now)
+    }
     fn stop(&mut self) -> Result<(), HalError> {
         self.log.borrow_mut().push(Event::Stop(self.clock.now()));
         self.inner.stop()

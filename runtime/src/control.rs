@@ -645,6 +645,10 @@ where
                 OverrunPolicy::Stop => return Err(LoopError::Overrun { step, late_ns }),
                 OverrunPolicy::Skip => {
                     self.stats.skipped += 1;
+                    // No command this step, but the drives must hear from a live loop.
+                    self.base
+                        .keep_alive(self.clock.now())
+                        .map_err(LoopError::Base)?;
                     return Ok((StepOutcome::Skipped, MotionReport::default()));
                 }
             }

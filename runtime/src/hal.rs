@@ -69,6 +69,14 @@ pub trait DriveBase {
     /// Polls the motion started by the last `execute`: `Ok(None)` while it is still running,
     /// `Ok(Some(report))` once finished. `now` is the loop clock's time.
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError>;
+    /// Called on a step that issues no command (an overrun under `overrun_policy = skip`):
+    /// keeps the drives fed at rest and reports faults, so a loop that is alive but late
+    /// does not trip the drives' own watchdog the way a dead one would. Must not move the
+    /// wheels. Default: nothing to feed.
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        let _ = now;
+        Ok(())
+    }
     /// Stops the wheels now (zero velocity; the base may stay enabled). Must be safe to call
     /// at any time, repeatedly, including after errors.
     fn stop(&mut self) -> Result<(), HalError>;
@@ -105,6 +113,9 @@ impl<T: DriveBase + ?Sized> DriveBase for &mut T {
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
         (**self).poll_motion(now)
     }
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        (**self).keep_alive(now)
+    }
     fn stop(&mut self) -> Result<(), HalError> {
         (**self).stop()
     }
@@ -131,6 +142,9 @@ impl<T: DriveBase + ?Sized> DriveBase for Box<T> {
     }
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
         (**self).poll_motion(now)
+    }
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        (**self).keep_alive(now)
     }
     fn stop(&mut self) -> Result<(), HalError> {
         (**self).stop()

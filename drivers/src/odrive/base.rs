@@ -1235,6 +1235,20 @@ impl<B: CanBus> DriveBase for OdriveBase<B> {
         r
     }
 
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        if self.motion.is_some() {
+            // Mid-motion (not how the loop calls it): the motion's own stream feeds.
+            return self.poll_motion(now).map(|_| ());
+        }
+        self.service(now)?;
+        if self.is_ready() && self.now >= self.next_send {
+            // At rest: zero velocity at the command period, which feeds the drive watchdog.
+            self.next_send = self.now + self.cfg.command_period;
+            self.send_setpoints(0.0, 0.0)?;
+        }
+        Ok(())
+    }
+
     fn stop(&mut self) -> Result<(), HalError> {
         self.motion = None;
         self.watchdog.disarm();

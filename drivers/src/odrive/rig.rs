@@ -203,6 +203,10 @@ impl DriveBase for SimCanDrive {
         self.advance_to(now);
         self.base.poll_motion(now)
     }
+    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+        self.advance_to(now);
+        self.base.keep_alive(now)
+    }
     fn stop(&mut self) -> Result<(), HalError> {
         self.base.stop()
     }
