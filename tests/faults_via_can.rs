@@ -841,7 +841,7 @@ fn a_loop_late_on_every_step_keeps_the_drives_fed_and_never_moves() {
         assert_eq!(node.axis_error(), 0, "{name} axis error bits");
         assert_eq!(
             node.axis_state(),
-            axis_state::CLOSED_LOOP_CONTROL as u8,
+            axis_state::CLOSED_LOOP_CONTROL,
             "{name} axis left closed loop"
         );
         assert!(node.watchdog().is_some(), "{name}: drive watchdog not on");
