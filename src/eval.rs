@@ -143,6 +143,9 @@ pub struct EvalResult {
     pub detector_rule: String,
     pub extractor_name: String,
     pub policy_name: String,
+    /// The matcher and keypoint count this row's loop ran with: `--config`'s, unless the
+    /// policy file was trained with another observation, which it then runs with.
+    pub matcher: String,
 }
 
 /// Oracle arrival that also scores the keypoint stop rule on every step.
@@ -191,7 +194,9 @@ pub(crate) fn scene_for(seed: u64) -> Scene {
 }
 
 /// One thread's episodes, detector counts, extractor and policy names.
-type Share = (Vec<EpisodeEval>, DetectorCounts, String, String);
+/// A worker's episodes, detector counts, extractor and policy names, and the matcher its loop
+/// ran with (after adopting the policy file's observation).
+type Share = (Vec<EpisodeEval>, DetectorCounts, String, String, String);
 
 /// Runs `episodes` (indices `start, start + stride, ...`) for `spec`.
 fn run_share(
@@ -229,6 +234,7 @@ fn run_share(
             DetectorCounts::default(),
             name,
             spec.policy.clone(),
+            matcher_description(&cfg),
         ));
     };
     let mut sim = mk(first.scene_seed);
@@ -352,7 +358,7 @@ fn run_share(
             }),
         });
     }
-    Ok((out, counts, names.0, names.1))
+    Ok((out, counts, names.0, names.1, matcher_description(&cfg)))
 }
 
 /// The simulator settings of an evaluation at `width x height`: actuation noise on, noise
@@ -393,8 +399,10 @@ pub fn evaluate(
     let mut eps = Vec::with_capacity(episodes.len());
     let mut counts = DetectorCounts::default();
     let mut names = (String::new(), String::new());
+    let mut matcher = matcher_description(cfg);
     for s in shares {
-        let (e, c, en, pn) = s?;
+        let (e, c, en, pn, m) = s?;
+        matcher = m;
         eps.extend(e);
         counts.true_pos += c.true_pos;
         counts.false_pos += c.false_pos;
@@ -420,6 +428,7 @@ pub fn evaluate(
         episodes: eps,
         extractor_name: names.0,
         policy_name: names.1,
+        matcher,
     })
 }
 
@@ -614,7 +623,7 @@ fn pbvs_table(results: &[EvalResult]) -> String {
     s
 }
 
-/// The matcher every row's loop uses, from the config, for the tables' headers. The one
+/// The matcher a config sets, for the tables' headers and each row's `matcher`. The one
 /// place the evaluation reads the matcher's settings.
 pub fn matcher_description(cfg: &Config) -> String {
     format!(

@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use kprl::eval::{evaluate, markdown_table, Arrival, EvalSpec};
+use kprl::eval::{evaluate, markdown_table, matcher_description, Arrival, EvalSpec};
 use runtime::config::Config;
 use runtime::features::RewardConfig;
 use sim_backend::EpisodeSet;
@@ -47,6 +47,8 @@ fn evaluation_is_thread_independent_and_its_distances_are_consistent() {
     let one = evaluate(&spec, &cfg, &episodes, 1, reward).unwrap();
     let two = evaluate(&spec, &cfg, &episodes, 2, reward).unwrap();
     assert_eq!(one.episodes.len(), episodes.len());
+    // A built-in policy carries no observation of its own: the row runs the config's matcher.
+    assert_eq!(one.matcher, matcher_description(&cfg));
     for (a, b) in one.episodes.iter().zip(&two.episodes) {
         assert_eq!(
             (a.id, a.success, a.steps, a.closest_m.to_bits()),
@@ -95,5 +97,50 @@ fn evaluation_is_thread_independent_and_its_distances_are_consistent() {
     assert!(
         table.contains(&format!("| scan-memory | oracle | {front} | ")),
         "the start-side table counts the episodes in front: {table}"
+    );
+}
+
+/// The default XFeat files, or `None` (skip) offline unless `KPRL_REQUIRE_XFEAT=1` (CI).
+fn xfeat_or_skip() -> Option<()> {
+    match kprl::xfeat_files::ensure_xfeat(&kprl::xfeat_files::repo_root()) {
+        Ok(_) => Some(()),
+        Err(e) if std::env::var("KPRL_REQUIRE_XFEAT").as_deref() == Ok("1") => {
+            panic!("KPRL_REQUIRE_XFEAT=1 but the XFeat files cannot be built: {e:#}")
+        }
+        Err(e) => {
+            eprintln!("SKIPPED: the XFeat files cannot be built here: {e:#}");
+            None
+        }
+    }
+}
+
+/// The shipped policy file (contract kprl-policy/1) was trained with Lowe's ratio test and
+/// 48 keypoints: its row runs with that observation, not the config's default (cosine, 256),
+/// and says so, so a table's header cannot claim the default matcher for it.
+#[test]
+fn a_policy_file_row_runs_and_reports_the_observation_it_was_trained_with() {
+    if xfeat_or_skip().is_none() {
+        return;
+    }
+    let set = EpisodeSet::load(&repo_root().join("models/eval/test_episodes.json")).unwrap();
+    let spec = EvalSpec {
+        algorithm: "KeypointRL".into(),
+        extractor: "xfeat".into(),
+        policy: "keypointrl".into(),
+        arrival: Arrival::Oracle,
+    };
+    let mut cfg = Config::default();
+    cfg.control.max_steps = 3;
+    let reward = RewardConfig {
+        w_match: 0.1,
+        r_success: 10.0,
+    };
+    let r = evaluate(&spec, &cfg, &set.episodes[..1], 1, reward).unwrap();
+    assert_eq!(r.episodes.len(), 1);
+    assert_ne!(r.matcher, matcher_description(&cfg));
+    assert!(
+        r.matcher.contains("ratio 0.8") && r.matcher.contains("48 keypoints"),
+        "{}",
+        r.matcher
     );
 }

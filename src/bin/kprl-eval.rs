@@ -397,11 +397,18 @@ fn run_table(cli: TableArgs) -> Result<()> {
             s.len()
         }
     );
+    let default_matcher = matcher_description(&cfg);
     println!(
         "Extractor {:?}; matcher (from --config): {}\n",
-        cli.extractor,
-        matcher_description(&cfg)
+        cli.extractor, default_matcher
     );
+    // A policy file trained with another matcher or keypoint count runs with its own.
+    for r in results.iter().filter(|r| r.matcher != default_matcher) {
+        println!(
+            "Row {:?} runs with its policy file's observation: {}\n",
+            r.spec.algorithm, r.matcher
+        );
+    }
     print!("{}", markdown_table(&results));
     if let Some(j) = &cli.json {
         std::fs::write(j, serde_json::to_string_pretty(&results)?)
