@@ -75,6 +75,7 @@ fn control_steps_do_not_allocate_after_warm_up() {
         bias: 0.0,
         w_match: 1.0,
         w_cos: -1.0,
+        match_scale: 48,
         p_min: 1.0,
     });
     for step in 0..20 {

@@ -599,6 +599,14 @@ impl Config {
                 p.push(format!("{name} = {v} is not a finite number"));
             }
         }
+        range_i(
+            &mut p,
+            "control.arrival_logistic.match_scale",
+            lg.match_scale as i64,
+            1,
+            crate::features::MAX_KEYPOINTS as i64,
+            "",
+        );
         range_f(
             &mut p,
             "control.arrival_logistic.p_min",
@@ -883,7 +891,20 @@ mod tests {
         .unwrap();
         assert_eq!(c.control.arrival, ArrivalRule::Logistic);
         assert_eq!(c.control.arrival_logistic.w_cos, -7.5);
+        // Written before match_scale existed: fitted at 48.
+        assert_eq!(c.control.arrival_logistic.match_scale, 48);
+        let c = Config::from_toml_str(
+            "[control]\narrival_logistic = { bias = 1.5, w_match = 8.0, w_cos = -7.5, match_scale = 256, p_min = 0.6 }\n",
+            "x",
+        )
+        .unwrap();
+        assert_eq!(c.control.arrival_logistic.match_scale, 256);
         let err = |text: &str| Config::from_toml_str(text, "x").unwrap_err().to_string();
+        let msg = err("[control]\narrival_logistic = { bias = 1.5, w_match = 8.0, w_cos = -7.5, match_scale = 0, p_min = 0.5 }\n");
+        assert!(
+            msg.contains("control.arrival_logistic.match_scale = 0"),
+            "{msg}"
+        );
         let msg = err("[control]\narrival_logistic = { bias = 1.5, w_match = 8.0, w_cos = -7.5, p_min = 1.5 }\n");
         assert!(
             msg.contains("control.arrival_logistic.p_min = 1.5"),

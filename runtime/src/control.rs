@@ -216,8 +216,12 @@ impl ArrivalCheck for MatchCountArrival {
 #[serde(deny_unknown_fields)]
 pub struct LogisticArrival {
     pub bias: f32,
-    /// Weight of `min(n_match, 48) / 48` (a fixed scale, whatever the keypoint count).
+    /// Weight of `min(n_match, match_scale) / match_scale`.
     pub w_match: f32,
+    /// The match count's scale (the fit's keypoint count K): above it the feature saturates.
+    /// Files written before the key existed were fitted at 48.
+    #[serde(default = "LogisticArrival::paper_scale")]
+    pub match_scale: u32,
     /// Weight of the global descriptors' cosine distance (0 = same direction, 2 = opposite).
     pub w_cos: f32,
     /// Fire at this probability or above.
@@ -227,19 +231,31 @@ pub struct LogisticArrival {
 impl LogisticArrival {
     /// Fitted by `kprl-train arrival` (defaults: 100 goals x 24 views in each of the 8
     /// training scenes, `--max-fpr 0.01`, seed 1) for the default extractor (XFeat f32,
-    /// 160x120, 1x) and matcher (ratio 0.8): precision 0.773, recall 0.256 on those views.
-    /// Another extractor or scale needs its own fit. See `models/policy/MODEL_CARD.md`.
+    /// 160x120, 1x) and the shipped policy's matcher (ratio 0.8, 48 keypoints): precision
+    /// 0.773, recall 0.256 on those views. Another extractor, matcher or K needs its own fit
+    /// (`kprl-train arrival` fits at `match_scale` = K). See `models/policy/MODEL_CARD.md`.
     pub const DEFAULT: LogisticArrival = LogisticArrival {
         bias: 1.836_030_1,
         w_match: 8.385_293,
+        match_scale: PAPER_KEYPOINTS as u32,
         w_cos: -7.621_910_6,
         p_min: 0.613_152_1,
     };
 
+    fn paper_scale() -> u32 {
+        PAPER_KEYPOINTS as u32
+    }
+
+    /// The match feature: `min(n_match, match_scale) / match_scale`.
+    pub fn match_feature(match_scale: u32, n_match: usize) -> f32 {
+        let scale = match_scale.max(1) as usize;
+        n_match.min(scale) as f32 / scale as f32
+    }
+
     /// P(arrived) for one step's matches and global distance.
     pub fn probability(&self, n_match: usize, cos_dist: f32) -> f32 {
         let z = self.bias
-            + self.w_match * (n_match.min(PAPER_KEYPOINTS) as f32 / PAPER_KEYPOINTS as f32)
+            + self.w_match * Self::match_feature(self.match_scale, n_match)
             + self.w_cos * cos_dist;
         1.0 / (1.0 + (-z).exp())
     }
@@ -282,8 +298,8 @@ impl SelfArrival {
         match self {
             SelfArrival::MatchCount(m) => format!("n_match >= {}", m.min_matches),
             SelfArrival::Logistic(l) => format!(
-                "logistic P(arrived; n_match, cos_dist) >= {} (bias {}, w_match {}, w_cos {})",
-                l.p_min, l.bias, l.w_match, l.w_cos
+                "logistic P(arrived; n_match, cos_dist) >= {} (bias {}, w_match {}, w_cos {}, match_scale {})",
+                l.p_min, l.bias, l.w_match, l.w_cos, l.match_scale
             ),
         }
     }
@@ -710,6 +726,7 @@ mod tests {
             bias: 2.0,
             w_match: 8.0,
             w_cos: -8.0,
+            match_scale: 48,
             p_min: 0.5,
         };
         assert!((lg.probability(0, 0.25) - 0.5).abs() < 1e-6);
@@ -718,6 +735,14 @@ mod tests {
         assert!(rule.fires(&rec(6, 0.3)), "matches raise the probability");
         // More than 48 matches cannot push it further than 48.
         assert_eq!(lg.probability(500, 1.0), lg.probability(48, 1.0));
+        // At a scale of 256 they can, up to 256.
+        let wide = LogisticArrival {
+            match_scale: 256,
+            ..lg
+        };
+        assert!(wide.probability(200, 1.0) > wide.probability(48, 1.0));
+        assert_eq!(wide.probability(500, 1.0), wide.probability(256, 1.0));
+        assert!((wide.probability(256, 1.0) - lg.probability(48, 1.0)).abs() < 1e-6);
         let mut c = crate::config::Config::default().control;
         assert_eq!(
             SelfArrival::from_config(&c),

@@ -382,6 +382,10 @@ struct ArrivalArgs {
     /// Largest false-positive rate allowed on the sampled (nearby, hard) negatives.
     #[arg(long, default_value_t = 0.01)]
     max_fpr: f64,
+    /// The match count's scale in the model (`control.arrival_logistic.match_scale`): the
+    /// feature is min(n_match, N) / N. Default: --keypoints, so it does not saturate.
+    #[arg(long)]
+    match_scale: Option<u32>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Also match every view against the goal view's centre zoomed by this factor (> 1,
@@ -723,7 +727,14 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         a.seed,
     )
     .map_err(anyhow::Error::msg)?;
-    let model = fit(&samples, a.max_fpr).map_err(anyhow::Error::msg)?;
+    let match_scale = a.match_scale.unwrap_or(a.ex.keypoints as u32);
+    if !(1..=runtime::features::MAX_KEYPOINTS as u32).contains(&match_scale) {
+        bail!(
+            "--match-scale {match_scale}: must be in 1..={}",
+            runtime::features::MAX_KEYPOINTS
+        );
+    }
+    let model = fit(&samples, a.max_fpr, match_scale).map_err(anyhow::Error::msg)?;
     let fitted = quality(&samples, |s| {
         model.probability(s.n_match as usize, s.cos_dist) >= model.p_min
     });
@@ -749,8 +760,8 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         sim_backend::train::arrival::signal_by_distance(&samples)
     );
     println!(
-        "[control]\narrival = \"logistic\"\narrival_logistic = {{ bias = {}, w_match = {}, w_cos = {}, p_min = {} }}",
-        model.bias, model.w_match, model.w_cos, model.p_min
+        "[control]\narrival = \"logistic\"\narrival_logistic = {{ bias = {}, w_match = {}, w_cos = {}, match_scale = {}, p_min = {} }}",
+        model.bias, model.w_match, model.w_cos, model.match_scale, model.p_min
     );
     if let Some(path) = &a.json {
         let doc = serde_json::json!({

@@ -262,7 +262,11 @@ pub fn quality(
 /// Logistic regression by Newton's method (a small ridge keeps it finite on separable
 /// data), then `p_min` = the lowest probability whose false-positive rate on `samples`
 /// stays at or below `max_fpr`.
-pub fn fit(samples: &[ArrivalSample], max_fpr: f64) -> Result<LogisticArrival, String> {
+pub fn fit(
+    samples: &[ArrivalSample],
+    max_fpr: f64,
+    match_scale: u32,
+) -> Result<LogisticArrival, String> {
     let pos = samples.iter().filter(|s| s.success).count();
     if pos == 0 || pos == samples.len() {
         return Err(format!(
@@ -273,7 +277,7 @@ pub fn fit(samples: &[ArrivalSample], max_fpr: f64) -> Result<LogisticArrival, S
     let x = |s: &ArrivalSample| {
         [
             1.0f64,
-            s.n_match.min(PAPER_KEYPOINTS as u32) as f64 / PAPER_KEYPOINTS as f64,
+            LogisticArrival::match_feature(match_scale, s.n_match as usize) as f64,
             s.cos_dist as f64,
         ]
     };
@@ -311,6 +315,7 @@ pub fn fit(samples: &[ArrivalSample], max_fpr: f64) -> Result<LogisticArrival, S
         bias: beta[0] as f32,
         w_match: beta[1] as f32,
         w_cos: beta[2] as f32,
+        match_scale,
         p_min: 1.0,
     };
     // Negatives' probabilities, highest first: the threshold sits just above the
@@ -464,7 +469,7 @@ mod tests {
                 s.push(sample(rng.index(6) as u32, rng.range_f32(0.2, 1.0), false));
             }
         }
-        let m = fit(&s, 0.01).unwrap();
+        let m = fit(&s, 0.01, 48).unwrap();
         assert!(m.w_cos < -5.0, "{m:?}");
         let q = quality(&s, |x| {
             m.probability(x.n_match as usize, x.cos_dist) >= m.p_min
@@ -472,8 +477,8 @@ mod tests {
         assert!(q.false_positive_rate <= 0.01 + 1e-9, "{q:?}");
         assert!(q.recall > 0.2, "{q:?}");
         // A looser FPR budget admits more.
-        let loose = fit(&s, 0.1).unwrap();
+        let loose = fit(&s, 0.1, 48).unwrap();
         assert!(loose.p_min < m.p_min);
-        assert!(fit(&s[..1], 0.01).is_err());
+        assert!(fit(&s[..1], 0.01, 48).is_err());
     }
 }
