@@ -6,24 +6,13 @@
 //! runs this test on mutated copies (a zeroed descriptor head, swapped policy outputs) and
 //! shows it fail there and pass on the real files.
 
+mod support;
+use support::xfeat_or_skip;
+
 use std::path::PathBuf;
 use std::process::Command;
 
 use serde_json::Value;
-
-/// The default XFeat files, or `None` (skip) offline unless `KPRL_REQUIRE_XFEAT=1` (CI).
-fn xfeat_or_skip() -> Option<()> {
-    match kprl::xfeat_files::ensure_xfeat(&kprl::xfeat_files::repo_root()) {
-        Ok(_) => Some(()),
-        Err(e) if std::env::var("KPRL_REQUIRE_XFEAT").as_deref() == Ok("1") => {
-            panic!("KPRL_REQUIRE_XFEAT=1 but the XFeat files cannot be built: {e:#}")
-        }
-        Err(e) => {
-            eprintln!("SKIPPED: the XFeat files cannot be built here: {e:#}");
-            None
-        }
-    }
-}
 
 fn run_default(name: &str, extra: &[&str]) -> Option<Value> {
     xfeat_or_skip()?;

@@ -3,6 +3,9 @@
 //! count, and the per-episode figures agree with each other (a success came within 1 m,
 //! nothing comes closer than 0 or ends farther than it ever was).
 
+mod support;
+use support::xfeat_or_skip;
+
 use std::path::PathBuf;
 
 use kprl::eval::{evaluate, markdown_table, matcher_description, Arrival, EvalSpec};
@@ -98,20 +101,6 @@ fn evaluation_is_thread_independent_and_its_distances_are_consistent() {
         table.contains(&format!("| scan-memory | oracle | {front} | ")),
         "the start-side table counts the episodes in front: {table}"
     );
-}
-
-/// The default XFeat files, or `None` (skip) offline unless `KPRL_REQUIRE_XFEAT=1` (CI).
-fn xfeat_or_skip() -> Option<()> {
-    match kprl::xfeat_files::ensure_xfeat(&kprl::xfeat_files::repo_root()) {
-        Ok(_) => Some(()),
-        Err(e) if std::env::var("KPRL_REQUIRE_XFEAT").as_deref() == Ok("1") => {
-            panic!("KPRL_REQUIRE_XFEAT=1 but the XFeat files cannot be built: {e:#}")
-        }
-        Err(e) => {
-            eprintln!("SKIPPED: the XFeat files cannot be built here: {e:#}");
-            None
-        }
-    }
 }
 
 /// The shipped policy file (contract kprl-policy/1) was trained with Lowe's ratio test and

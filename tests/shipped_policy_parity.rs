@@ -8,6 +8,8 @@
 //! `KPRL_PARITY_ORT_MODEL` makes onnxruntime run another file (`scripts/mutation_check.sh`
 //! gives it a mutated copy to show the test fails).
 
+mod support;
+
 use std::path::PathBuf;
 use std::process::Command;
 use std::sync::{Arc, Mutex};
@@ -85,17 +87,10 @@ fn parity(name: &str, extractor: &str, tol: (f64, f64)) {
     if !ort_available() {
         return;
     }
-    let root = kprl::xfeat_files::repo_root();
-    match kprl::xfeat_files::ensure_xfeat(&root) {
-        Ok(_) => {}
-        Err(e) if std::env::var("KPRL_REQUIRE_XFEAT").as_deref() == Ok("1") => {
-            panic!("KPRL_REQUIRE_XFEAT=1 but the XFeat files cannot be built: {e:#}")
-        }
-        Err(e) => {
-            eprintln!("SKIPPED: the XFeat files cannot be built here: {e:#}");
-            return;
-        }
+    if support::xfeat_or_skip().is_none() {
+        return;
     }
+    let root = kprl::xfeat_files::repo_root();
     let mut cfg = Config::default();
     cfg.models.policy = name.into();
     cfg.models.extractor = extractor.into();

@@ -124,3 +124,18 @@ impl<H: ExtractHook> Extractor for SpyExtractor<H> {
         self.hook.extract(n, &mut self.inner, frame, out)
     }
 }
+
+/// Builds the default XFeat files if needed: `Some(())` when they are there, `None` (skip,
+/// with a `SKIPPED:` line) offline, a panic under `KPRL_REQUIRE_XFEAT=1` (CI installs them).
+pub fn xfeat_or_skip() -> Option<()> {
+    match kprl::xfeat_files::ensure_xfeat(&kprl::xfeat_files::repo_root()) {
+        Ok(_) => Some(()),
+        Err(e) if std::env::var("KPRL_REQUIRE_XFEAT").as_deref() == Ok("1") => {
+            panic!("KPRL_REQUIRE_XFEAT=1 but the XFeat files cannot be built: {e:#}")
+        }
+        Err(e) => {
+            eprintln!("SKIPPED: the XFeat files cannot be built here: {e:#}");
+            None
+        }
+    }
+}

@@ -16,7 +16,7 @@ use std::sync::Arc;
 
 use runtime::control::LogisticArrival;
 use runtime::features::{
-    cosine_distance, match_features, DescriptorCode, Features, MatchRule, MatchSet, PAPER_KEYPOINTS,
+    cosine_distance, match_features, DescriptorCode, Features, MatchRule, MatchSet,
 };
 use runtime::msg::Frame;
 use runtime::perception::Extractor;
@@ -388,7 +388,7 @@ mod tests {
                 4,
                 10,
                 MatchRule::default(),
-                PAPER_KEYPOINTS,
+                runtime::features::PAPER_KEYPOINTS,
                 &[],
                 9,
             )
