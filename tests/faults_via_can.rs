@@ -83,6 +83,16 @@ struct Probe {
 }
 
 impl Probe {
+    /// The frames port `host` put on the wire since the log was last taken, in order.
+    fn host_wire(&self, host: PortId) -> Vec<drivers::CanFrame> {
+        self.bus
+            .take_log()
+            .into_iter()
+            .filter(|(p, _)| *p == host)
+            .map(|(_, f)| f)
+            .collect()
+    }
+
     fn detect(&self) {
         if self.det.get().is_none() {
             let st = self.bus.stats(self.host);
@@ -454,13 +464,7 @@ fn run_fault(
     // the nodes: after a fault kprl-run ends the run).
     let end = lp.clock.now().max(lp.base.inner.drive.now()) + Duration::from_millis(200);
     lp.base.inner.drive.advance_to(end);
-    let wire: Vec<drivers::CanFrame> = probe
-        .bus
-        .take_log()
-        .into_iter()
-        .filter(|(p, _)| *p == host)
-        .map(|(_, f)| f)
-        .collect();
+    let wire = probe.host_wire(host);
     // The host's frames leave in queue order; those queued before detection are the first
     // (enqueued since recording) minus (discarded since recording, all by the reaction's
     // first stop or earlier: the reaction's stop empties the queue of older frames).
@@ -846,13 +850,7 @@ fn a_loop_late_on_every_step_keeps_the_drives_fed_and_never_moves() {
         );
         assert!(node.watchdog().is_some(), "{name}: drive watchdog not on");
     }
-    let wire: Vec<drivers::CanFrame> = probe
-        .bus
-        .take_log()
-        .into_iter()
-        .filter(|(p, _)| *p == host)
-        .map(|(_, f)| f)
-        .collect();
+    let wire = probe.host_wire(host);
     let sp = host_setpoints(&wire);
     assert!(sp.len() >= 2 * 30, "only {} keep-alive setpoints", sp.len());
     assert!(

@@ -19,6 +19,18 @@ mod support;
 
 const STEPS: u32 = 60;
 
+/// `kprl-run --backend replay --input path`, which must succeed: its stdout.
+fn replay_ok(path: &Path) -> String {
+    let o = kprl_run(&["--backend", "replay", "--input", path.to_str().unwrap()]);
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        text(&o.stderr),
+        text(&o.stdout)
+    );
+    text(&o.stdout)
+}
+
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
@@ -501,18 +513,8 @@ fn sigkill_mid_episode_leaves_complete_chunks_readable_and_replayable() {
     }
 
     // The complete part replays exactly.
-    let o = kprl_run(&["--backend", "replay", "--input", path.to_str().unwrap()]);
-    assert!(
-        o.status.success(),
-        "{}\n{}",
-        text(&o.stderr),
-        text(&o.stdout)
-    );
-    assert!(
-        text(&o.stdout).contains("ends early"),
-        "{}",
-        text(&o.stdout)
-    );
+    let out = replay_ok(&path);
+    assert!(out.contains("ends early"), "{out}");
 
     // And the independent reader streams it up to the torn tail.
     if let Some(py) = python_check(&path, true) {
@@ -546,18 +548,8 @@ fn recordings_from_before_the_sdk_schemas_still_replay_and_salvage() {
         assert_eq!(m.channel.message_encoding, "json", "{}", m.channel.topic);
     }
 
-    let o = kprl_run(&["--backend", "replay", "--input", path.to_str().unwrap()]);
-    assert!(
-        o.status.success(),
-        "{}\n{}",
-        text(&o.stderr),
-        text(&o.stdout)
-    );
-    assert!(
-        text(&o.stdout).contains("2/2 steps identical"),
-        "{}",
-        text(&o.stdout)
-    );
+    let out = replay_ok(&path);
+    assert!(out.contains("2/2 steps identical"), "{out}");
 
     // Without its summary and footer (as a killed run leaves it), the chunks still read.
     let torn = &bytes[..bytes.len() - 300];
