@@ -402,8 +402,14 @@ fn run_table(cli: TableArgs) -> Result<()> {
         "Extractor {:?}; matcher (from --config): {}\n",
         cli.extractor, default_matcher
     );
-    // A policy file trained with another matcher or keypoint count runs with its own.
+    // A policy file trained with another matcher or keypoint count runs with its own (once
+    // per row name: the oracle and self-stop results of a row share it).
+    let mut named: Vec<&str> = Vec::new();
     for r in results.iter().filter(|r| r.matcher != default_matcher) {
+        if named.contains(&r.spec.algorithm.as_str()) {
+            continue;
+        }
+        named.push(&r.spec.algorithm);
         println!(
             "Row {:?} runs with its policy file's observation: {}\n",
             r.spec.algorithm, r.matcher
