@@ -11,6 +11,8 @@
 # Why these settings (bus pitfalls seen in real systems):
 # - restart-ms: after bus-off (a wiring fault, a missing terminator, a drive rebooting) the
 #   controller stays off the bus until restarted; restart-ms makes the kernel restart it.
+#   kprl-run restarts it sooner itself (link down/up, which also drops what the kernel had
+#   queued; needs CAP_NET_ADMIN): restart-ms is the fallback when it cannot.
 # - txqueuelen: the default queue of 10 frames overflows (ENOBUFS) in bursts, e.g. start-up
 #   or two axes' setpoints plus requests at 50 Hz; kprl-run never busy-retries a full queue.
 # - The interface is taken down first: frames queued while the bus was down would go out

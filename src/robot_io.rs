@@ -33,6 +33,7 @@ pub fn odrive_config(cfg: &Config) -> OdriveConfig {
         command_period: Duration::from_secs_f64(1.0 / c.command_rate_hz as f64),
         heartbeat_timeout: Duration::from_millis(c.heartbeat_timeout_ms as u64),
         stop_settle_timeout: Duration::from_millis(c.stop_settle_ms as u64),
+        flush_link_on_bus_off: c.flush_link_on_bus_off,
         ..OdriveConfig::default()
     }
 }
@@ -347,5 +348,54 @@ mod tests {
         std::fs::write(dir.join("x.txt"), b"hello").unwrap();
         let e = load_goal_image(&dir.join("x.txt"), 16, 12).unwrap_err();
         assert!(e.to_string().contains("not a PNG or JPEG"), "{e}");
+    }
+}
+
+/// `CAP_NET_ADMIN`'s bit in the capability sets (linux/capability.h).
+const CAP_NET_ADMIN: u32 = 12;
+
+/// Whether this process may take the CAN link down and up (`CAP_NET_ADMIN` in its
+/// effective set, read from `/proc/self/status`); `None` where that cannot be read.
+pub fn has_cap_net_admin() -> Option<bool> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    cap_eff_has(&status, CAP_NET_ADMIN)
+}
+
+fn cap_eff_has(status: &str, bit: u32) -> Option<bool> {
+    let hex = status
+        .lines()
+        .find_map(|l| l.strip_prefix("CapEff:"))?
+        .trim();
+    let mask = u64::from_str_radix(hex, 16).ok()?;
+    Some(mask & (1u64 << bit) != 0)
+}
+
+/// The start-up warning when a bus-off cannot be answered with a link flush, if one is due.
+pub fn link_flush_warning(cfg: &Config, iface: &str) -> Option<String> {
+    if !cfg.can.flush_link_on_bus_off || has_cap_net_admin() != Some(false) {
+        return None;
+    }
+    Some(format!(
+        "{iface}: no CAP_NET_ADMIN: after a bus-off the runtime cannot take the link down and \
+         up, so setpoints the kernel queued before it go out ahead of the stop when the \
+         controller restarts. Grant it (deploy/kprl.service: AmbientCapabilities=CAP_NET_ADMIN) \
+         or set can.flush_link_on_bus_off = false to accept that"
+    ))
+}
+
+#[cfg(test)]
+mod cap_tests {
+    use super::cap_eff_has;
+
+    #[test]
+    fn the_effective_set_is_read_from_proc_status() {
+        let root = "Name:\tkprl-run\nCapInh:\t0000000000000000\nCapEff:\t000001ffffffffff\n";
+        let user = "CapEff:\t0000000000000000\n";
+        let net_admin_only = "CapEff:\t0000000000001000\n";
+        assert_eq!(cap_eff_has(root, 12), Some(true));
+        assert_eq!(cap_eff_has(user, 12), Some(false));
+        assert_eq!(cap_eff_has(net_admin_only, 12), Some(true));
+        assert_eq!(cap_eff_has(net_admin_only, 13), Some(false));
+        assert_eq!(cap_eff_has("Name:\tx\n", 12), None);
     }
 }

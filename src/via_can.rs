@@ -15,6 +15,7 @@
 
 use core::fmt;
 use core::time::Duration;
+use drivers::can::{BusState, CanBus as _};
 use drivers::inproc::{InProcBus, InProcConfig};
 use drivers::odrive::{OdriveConfig, SimCanDrive, SimNodeConfig};
 use runtime::features::Features;
@@ -319,11 +320,23 @@ pub struct ViaCanBase {
     bus_off_until: Option<Instant>,
 }
 
+/// The bus `--via-can` stands in for: SocketCAN's, whose transmit queue is the kernel's
+/// (`discard_pending_tx` cannot reach it; only a link flush empties it), with the
+/// `txqueuelen` that deploy/can-up.sh sets.
+fn socketcan_like() -> InProcConfig {
+    InProcConfig {
+        tx_queue_len: 1000,
+        kernel_tx_queue: true,
+        ..InProcConfig::default()
+    }
+}
+
 impl ViaCanBase {
     /// Builds the bus and the two simulated nodes and runs the drive start-up sequence
     /// (Clear_Errors, closed loop, velocity mode) over the bus at `now`.
     pub fn start(sim: SimBackend, cfg: OdriveConfig, now: Instant) -> anyhow::Result<Self> {
-        Self::started(sim, SimCanDrive::new_at(cfg, now)?, now)
+        let drive = SimCanDrive::with_start(cfg, socketcan_like(), SimNodeConfig::new, now)?;
+        Self::started(sim, drive, now)
     }
 
     /// [`Self::start`] with simulated ODrives whose own watchdog is off at power-up, as a
@@ -341,7 +354,7 @@ impl ViaCanBase {
             watchdog_timeout: None,
             ..SimNodeConfig::new(n)
         };
-        let drive = SimCanDrive::with_start(cfg, InProcConfig::default(), node, now)?;
+        let drive = SimCanDrive::with_start(cfg, socketcan_like(), node, now)?;
         on_bus(drive.bus());
         Self::started(sim, drive, now)
     }
@@ -380,6 +393,10 @@ impl ViaCanBase {
 
     /// `bus-off`: the controller comes back once restart-ms has passed.
     fn restart_after_bus_off(&mut self, now: Instant) {
+        if self.drive.base.bus().state() != BusState::BusOff {
+            // The base flushed the link (down/up), which restarted the controller.
+            self.bus_off_until = None;
+        }
         if let Some(until) = self.bus_off_until {
             if now >= until {
                 self.drive.advance_to(until);
@@ -408,7 +425,7 @@ impl ViaCanBase {
             plan.fire(
                 SimFaultKind::BusOff,
                 t,
-                "the host's CAN controller goes bus-off mid-motion (restart in 100 ms)",
+                "the host's CAN controller goes bus-off mid-motion (the kernel would restart it in 100 ms)",
             );
         } else if plan.due(SimFaultKind::AxisLost) {
             self.drive.pair.right.set_offline(true);
@@ -513,6 +530,7 @@ impl DriveBase for ViaCanBase {
             self.drive.advance_to(now);
         }
         let r = self.drive.stop();
+        self.restart_after_bus_off(self.drive.now());
         if let (Some(until), Some(c)) = (self.bus_off_until, &self.follow) {
             // The stop is owed while bus-off; the controller restarts after restart-ms and
             // the base's next call sends it first.

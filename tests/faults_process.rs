@@ -286,8 +286,8 @@ fn check(
         let bound = match (mode, kind) {
             // The loop comes back after its 1 s stall; the watchdog tripped 250 ms in.
             (Mode::SimClock, "stall") => 750_000 + PERIOD_US,
-            // The stop is owed while bus-off and goes out first after the 100 ms restart.
-            (Mode::SimClock, "bus-off") => 100_000 + PERIOD_US,
+            // Bus-off is answered by a link flush (down/up), then the stop: no wait for the
+            // kernel's 100 ms restart, and nothing queued before it goes out.
             // Seen in the lost axis's estimates (3 contradicting ones, 10 ms apart) or
             // their absence (can.encoder timeout 50 ms), then one period.
             (Mode::SimClock, "axis-lost") => 50_000 + PERIOD_US,
@@ -480,7 +480,7 @@ fn stall(mode: Mode) -> Row {
 
 fn bus_off(mode: Mode) -> Row {
     check(
-        "host CAN controller bus-off (restart 100 ms)",
+        "host CAN controller bus-off (link flushed, then the stop)",
         "bus-off",
         &[],
         3,
@@ -544,7 +544,7 @@ fn stalled_loop_exit_3_drive_watchdog_disarms_both_axes() {
 }
 
 #[test]
-fn bus_off_exit_3_stop_first_after_the_restart() {
+fn bus_off_exit_3_the_link_is_flushed_and_the_stop_goes_out_first_at_once() {
     assert_mid_motion(&bus_off(Mode::SimClock));
 }
 

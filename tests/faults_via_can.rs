@@ -407,7 +407,8 @@ struct Row {
     phase: &'static str,
     /// Whether the last setpoint on the wire before detection was non-zero, per axis.
     moving: (bool, bool),
-    /// Non-zero setpoints already on the wire at detection (completed after it).
+    /// Non-zero setpoints queued before detection that completed after it (on the wire, or
+    /// in the kernel's queue ahead of the stop).
     in_flight: usize,
 }
 
@@ -472,6 +473,21 @@ fn run_fault(
     let queued_before = queued_before as usize;
     assert!(queued_before <= wire.len(), "{fault}");
     let (pre, post) = wire.split_at(queued_before);
+    // Frames queued before detection stay in the kernel's queue (SocketCAN: nothing below
+    // the socket is recalled but by a link flush, which only bus-off gets) and leave
+    // back-to-back at wire speed ahead of the stop: all of them are out within their own
+    // wire time after detection.
+    let late: Vec<&drivers::CanFrame> = pre.iter().filter(|f| f.timestamp() > det.bus).collect();
+    let drained_by = det.bus + Duration::from_nanos(SETPOINT_WIRE_NS * late.len() as u64);
+    for f in &late {
+        assert!(
+            f.timestamp() <= drained_by,
+            "{fault}: a frame queued before detection left {:?} after it, later than the \
+             queue's {} frames take on the wire",
+            f.timestamp().saturating_since(det.bus),
+            late.len()
+        );
+    }
     let (pre, post) = (host_setpoints(pre), host_setpoints(post));
 
     let period = OdriveConfig::default().command_period;
@@ -485,16 +501,11 @@ fn run_fault(
             .rfind(|s| s.1 == node)
             .unwrap_or_else(|| panic!("{fault}: node {node} never got a setpoint"));
         moving[i] = last_pre.2 != 0.0;
-        // A frame already queued when the fault was detected and not discarded was on the
-        // wire (a controller cannot recall it): it must have started by detection.
-        for s in pre.iter().filter(|s| s.1 == node && s.0 > det.bus) {
-            let started = Instant(s.0 .0 - SETPOINT_WIRE_NS);
-            assert!(
-                started <= det.bus,
-                "{fault}: stale setpoint to node {node} went out after detection: {s:?}"
-            );
-            in_flight += (s.2 != 0.0) as usize;
-        }
+        // Setpoints queued before detection that left after it (bounded above).
+        in_flight += pre
+            .iter()
+            .filter(|s| s.1 == node && s.0 > det.bus && s.2 != 0.0)
+            .count();
         let mine: Vec<&Setpoint> = post.iter().filter(|s| s.1 == node).collect();
         let stop = mine
             .first()

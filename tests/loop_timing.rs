@@ -31,7 +31,8 @@ const H: u32 = 120;
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Event {
     Capture(Instant),
-    Execute(Instant),
+    /// A command the base was given, and when.
+    Execute(Instant, Action),
     Stop(Instant),
 }
 
@@ -71,7 +72,7 @@ struct SpyBase<D> {
 
 impl<D: DriveBase> DriveBase for SpyBase<D> {
     fn execute(&mut self, action: Action) -> Result<(), HalError> {
-        self.log.borrow_mut().push(Event::Execute(self.clock.now()));
+        self.log.borrow_mut().push(Event::Execute(self.clock.now(), action));
         self.inner.execute(action)
     }
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
@@ -242,7 +243,7 @@ fn commands_are_issued_exactly_at_t0_plus_latency() {
     let executes: Vec<_> = log
         .iter()
         .filter_map(|e| match e {
-            Event::Execute(t) => Some(*t),
+            Event::Execute(t, _) => Some(*t),
             _ => None,
         })
         .collect();
@@ -293,7 +294,7 @@ fn overruns_are_counted_and_skipped_under_skip() {
         .log
         .borrow()
         .iter()
-        .filter(|e| matches!(e, Event::Execute(_)))
+        .filter(|e| matches!(e, Event::Execute(..)))
         .count();
     assert_eq!(executes, 20, "a skipped step must not command the base");
 }
@@ -318,7 +319,7 @@ fn overrun_under_stop_policy_stops_the_base_and_faults() {
     let log = r.log.borrow();
     let n_exec = log
         .iter()
-        .filter(|e| matches!(e, Event::Execute(_)))
+        .filter(|e| matches!(e, Event::Execute(..)))
         .count();
     assert_eq!(n_exec, 2, "the late step's command must not be sent");
     assert!(matches!(log.last(), Some(Event::Stop(_))), "{log:?}");
@@ -349,7 +350,7 @@ fn stop_request_stops_the_base_before_returning() {
     );
     let n_exec = log
         .iter()
-        .filter(|e| matches!(e, Event::Execute(_)))
+        .filter(|e| matches!(e, Event::Execute(..)))
         .count();
     assert_eq!(n_exec, 4, "the 5th step was interrupted before its command");
 }
@@ -389,7 +390,7 @@ fn non_finite_policy_output_is_a_fault_and_stops_the_base() {
     let log = r.log.borrow();
     assert_eq!(
         log.iter()
-            .filter(|e| matches!(e, Event::Execute(_)))
+            .filter(|e| matches!(e, Event::Execute(..)))
             .count(),
         3
     );
@@ -517,10 +518,31 @@ fn the_scan_memory_counts_the_commands_sent_not_the_ones_chosen() {
         }
     }
     // The counters again, from their definition and not through ScanMemory: over the
-    // commands sent before step k (the odd steps; the even ones overran), the turns since
-    // the last forward step and the forward steps since the last turn.
+    // commands the drive base was given before step k's capture (read from the base's own
+    // log), the turns since the last forward step and the forward steps since the last turn.
+    let log = r.log.borrow();
+    let captures = log
+        .iter()
+        .filter(|e| matches!(e, Event::Capture(_)))
+        .count();
+    assert_eq!(captures, seen.len(), "one capture per step");
+    let mut sent_before: Vec<Vec<Action>> = Vec::new();
+    let mut sent = Vec::new();
+    for e in log.iter() {
+        match e {
+            Event::Capture(_) => sent_before.push(sent.clone()),
+            Event::Execute(_, a) => sent.push(*a),
+            Event::Stop(_) => {}
+        }
+    }
+    // Only the odd steps' choices went out (the even ones overran).
+    let odd: Vec<Action> = (0..seen.len())
+        .filter(|j| j % 2 == 1)
+        .map(|j| seen[j].2)
+        .collect();
+    assert_eq!(sent, odd);
     for (k, (_, memory, _)) in seen.iter().enumerate() {
-        let sent: Vec<Action> = (0..k).filter(|j| j % 2 == 1).map(|j| seen[j].2).collect();
+        let sent = &sent_before[k];
         let mut turns = 0u32;
         let mut forwards = 0u32;
         for a in sent.iter().rev() {

@@ -155,6 +155,10 @@ pub enum CanError {
     /// Any other OS error from a socket call.
     #[error("CAN {op}: os error {code}")]
     Io { op: &'static str, code: i32 },
+    /// [`CanBus::flush_link`] could not take the link down and up: the transport has no
+    /// such operation, or SocketCAN refused it (`EPERM`: the process lacks `CAP_NET_ADMIN`).
+    #[error("CAN link flush refused: {why}")]
+    FlushRefused { why: &'static str },
 }
 
 impl CanError {
@@ -171,6 +175,7 @@ impl CanError {
                 what: "CAN interface",
             },
             CanError::Io { op, code } => HalError::Io { what: op, code },
+            CanError::FlushRefused { why } => HalError::Disconnected { what: why },
         }
     }
 }
@@ -200,6 +205,8 @@ pub struct BusStats {
     pub bus_off_count: u64,
     /// Times the controller came back from bus-off.
     pub restart_count: u64,
+    /// Times [`CanBus::flush_link`] took the link down and up.
+    pub link_flushes: u64,
 }
 
 /// A CAN transport. See the module docs for the invariants.
@@ -219,6 +226,17 @@ pub trait CanBus {
     /// Transports that cannot reach their queue (SocketCAN's qdisc) return 0; they rely on
     /// refusing sends while bus-off instead.
     fn discard_pending_tx(&mut self) -> usize;
+    /// Drops every frame between this endpoint and the wire (our queue, the kernel's queue
+    /// and the controller's buffers) and restarts the controller, by taking the link down
+    /// and up; returns how many queued frames were dropped, where the transport can count
+    /// them. The drive base calls it on bus-off, so that the first frames after the restart
+    /// are its stop and not setpoints queued before the fault, which
+    /// [`CanBus::discard_pending_tx`] cannot reach on SocketCAN. The default refuses.
+    fn flush_link(&mut self) -> Result<usize, CanError> {
+        Err(CanError::FlushRefused {
+            why: "this CAN transport cannot take its link down and up",
+        })
+    }
 }
 
 impl<T: CanBus + ?Sized> CanBus for &mut T {
@@ -237,6 +255,9 @@ impl<T: CanBus + ?Sized> CanBus for &mut T {
     fn discard_pending_tx(&mut self) -> usize {
         (**self).discard_pending_tx()
     }
+    fn flush_link(&mut self) -> Result<usize, CanError> {
+        (**self).flush_link()
+    }
 }
 
 impl<T: CanBus + ?Sized> CanBus for Box<T> {
@@ -254,6 +275,9 @@ impl<T: CanBus + ?Sized> CanBus for Box<T> {
     }
     fn discard_pending_tx(&mut self) -> usize {
         (**self).discard_pending_tx()
+    }
+    fn flush_link(&mut self) -> Result<usize, CanError> {
+        (**self).flush_link()
     }
 }
 

@@ -12,6 +12,12 @@
 //! - bus-off per port ([`InProcBus::inject_bus_off`] / [`InProcBus::restart`]): the port
 //!   neither sends nor receives, and frames already in its transmit queue stay there and go
 //!   out after the restart unless discarded, as with a real controller;
+//! - optionally a kernel-owned transmit queue ([`InProcConfig::kernel_tx_queue`]): as with
+//!   SocketCAN, [`CanBus::discard_pending_tx`] cannot reach it, and only
+//!   [`CanBus::flush_link`] (the link taken down and up) empties it. Linux may also drop the
+//!   qdisc when bus-off turns the carrier off, but only once its link-watch work has run
+//!   (up to a second later, so a `restart-ms` restart can come first) and never the
+//!   controller's own buffers: the model keeps the frames, the case the drive code must handle;
 //! - every other attached port sees a sent frame (no echo to the sender, like SocketCAN's
 //!   default of `recv_own_msgs = 0`);
 //! - closing a port (dropping it) does not recall what it already queued: frames accepted by
@@ -45,6 +51,12 @@ pub struct InProcConfig {
     pub rx_queue_len: usize,
     /// Bit rate in bit/s; sets how long each frame occupies the wire.
     pub bitrate: u32,
+    /// The transmit queue is the kernel's, as with SocketCAN: `discard_pending_tx` cannot
+    /// reach it (returns 0); `flush_link` empties it.
+    pub kernel_tx_queue: bool,
+    /// `flush_link` is allowed (SocketCAN: the process has `CAP_NET_ADMIN`). When false it
+    /// fails with [`CanError::FlushRefused`], as without the capability.
+    pub link_flush_permitted: bool,
 }
 
 impl Default for InProcConfig {
@@ -53,6 +65,8 @@ impl Default for InProcConfig {
             tx_queue_len: 10,
             rx_queue_len: 256,
             bitrate: 500_000,
+            kernel_tx_queue: false,
+            link_flush_permitted: true,
         }
     }
 }
@@ -276,10 +290,16 @@ impl InProcBus {
 
     /// Restarts `port`'s controller after bus-off (like `restart-ms` expiring).
     pub fn restart(&self, port: PortId) {
+        let now = self.now();
         let mut g = self.lock();
+        pump(&mut g, now);
         let p = &mut g.ports[port.0];
         if p.state == BusState::BusOff {
             p.stats.restart_count += 1;
+            // What waited through the bus-off goes out from now on, not back-dated.
+            for (queued, _) in p.tx.iter_mut() {
+                *queued = (*queued).max(now);
+            }
         }
         p.stats.error_frames += 1;
         p.state = BusState::ErrorActive;
@@ -486,11 +506,40 @@ impl CanBus for InProcPort {
 
     fn discard_pending_tx(&mut self) -> usize {
         let mut g = self.bus.lock();
+        if g.cfg.kernel_tx_queue {
+            return 0;
+        }
         let p = &mut g.ports[self.idx];
         let n = p.tx.len();
         p.tx.clear();
         p.stats.tx_discarded += n as u64;
         n
+    }
+
+    /// Link down and up: the queue is dropped and the controller restarts error-active. A
+    /// frame already on the wire completes (nothing recalls it).
+    fn flush_link(&mut self) -> Result<usize, CanError> {
+        let now = self.bus.now();
+        let mut g = self.bus.lock();
+        pump(&mut g, now);
+        if !g.cfg.link_flush_permitted {
+            return Err(CanError::FlushRefused {
+                why: "link down/up not permitted (CAP_NET_ADMIN)",
+            });
+        }
+        let p = &mut g.ports[self.idx];
+        if !p.attached {
+            return Err(CanError::Down);
+        }
+        let n = p.tx.len();
+        p.tx.clear();
+        p.stats.tx_discarded += n as u64;
+        if p.state == BusState::BusOff {
+            p.stats.restart_count += 1;
+        }
+        p.state = BusState::ErrorActive;
+        p.stats.link_flushes += 1;
+        Ok(n)
     }
 }
 
@@ -609,6 +658,64 @@ mod tests {
         );
         let s = a.stats();
         assert_eq!((s.bus_off_count, s.restart_count), (1, 1));
+    }
+
+    #[test]
+    fn a_kernel_queue_survives_discard_and_bus_off_and_only_a_link_flush_empties_it() {
+        let (clock, bus) = bus(InProcConfig {
+            kernel_tx_queue: true,
+            ..Default::default()
+        });
+        let mut a = bus.attach("a");
+        let mut b = bus.attach("b");
+        for id in [7, 8, 9] {
+            a.try_send(&CanFrame::new(id, &[]).unwrap()).unwrap();
+        }
+        bus.inject_bus_off(a.id());
+        assert_eq!(
+            a.discard_pending_tx(),
+            0,
+            "SocketCAN cannot reach the qdisc"
+        );
+        bus.restart(a.id());
+        clock.advance(Duration::from_millis(1));
+        let ids: Vec<u16> = std::iter::from_fn(|| b.recv_timeout(Duration::ZERO).unwrap())
+            .map(|f| f.id())
+            .collect();
+        assert_eq!(ids, vec![7, 8, 9], "stale frames go out after the restart");
+
+        for id in [10, 11, 12] {
+            a.try_send(&CanFrame::new(id, &[]).unwrap()).unwrap();
+        }
+        bus.inject_bus_off(a.id());
+        // 10 was on the wire already; 11 and 12 wait below the socket.
+        assert_eq!(a.flush_link(), Ok(2));
+        assert_eq!(a.state(), BusState::ErrorActive, "the flush restarts it");
+        a.try_send(&CanFrame::new(13, &[]).unwrap()).unwrap();
+        clock.advance(Duration::from_millis(1));
+        let ids: Vec<u16> = std::iter::from_fn(|| b.recv_timeout(Duration::ZERO).unwrap())
+            .map(|f| f.id())
+            .collect();
+        assert_eq!(ids, vec![10, 13]);
+        let s = a.stats();
+        assert_eq!((s.link_flushes, s.restart_count, s.tx_discarded), (1, 2, 2));
+    }
+
+    #[test]
+    fn a_link_flush_without_permission_is_refused_and_changes_nothing() {
+        let (_clock, bus) = bus(InProcConfig {
+            kernel_tx_queue: true,
+            link_flush_permitted: false,
+            ..Default::default()
+        });
+        let mut a = bus.attach("a");
+        let _b = bus.attach("b");
+        a.try_send(&CanFrame::new(1, &[]).unwrap()).unwrap();
+        a.try_send(&CanFrame::new(2, &[]).unwrap()).unwrap();
+        bus.inject_bus_off(a.id());
+        assert!(matches!(a.flush_link(), Err(CanError::FlushRefused { .. })));
+        assert_eq!(a.state(), BusState::BusOff);
+        assert_eq!(bus.pending_tx(a.id()), 1);
     }
 
     #[test]

@@ -5,7 +5,12 @@
 //! [`crate::can::decode_error_frame`] and folded into [`CanBus::state`]. While the controller
 //! is bus-off, [`CanBus::try_send`] refuses frames: anything queued in the kernel then would
 //! go out stale when the bus comes back. The kernel queue itself cannot be flushed from a
-//! socket, so [`CanBus::discard_pending_tx`] returns 0 here.
+//! socket, so [`CanBus::discard_pending_tx`] returns 0 here; [`CanBus::flush_link`] takes the
+//! interface down and up over netlink instead (needs `CAP_NET_ADMIN`), which drops the qdisc
+//! and the controller's buffers and restarts the controller.
+//!
+//! Untested against a kernel here: the build machines have no CAN support at all (no `vcan`,
+//! no `vxcan`). The in-process bus with `kernel_tx_queue` models what this relies on.
 //!
 //! Received frames are stamped with the `Clock` passed to [`SocketCanBus::open`] at the moment
 //! they are read (use the control loop's clock so the times compare).
@@ -65,6 +70,23 @@ fn classify_open(iface: &str, op: &'static str, e: io::Error) -> OpenError {
             op,
             source: e,
         },
+    }
+}
+
+/// A netlink request's error as a [`CanError`]; `EPERM`/`EACCES` is the missing capability.
+fn netlink_to_can(op: &'static str, e: &socketcan::Error) -> CanError {
+    let errno = match e {
+        socketcan::Error::Nl(socketcan::nl::NlError::Netlink { errno }) => Some(*errno),
+        socketcan::Error::Io(io) => io.raw_os_error(),
+        _ => None,
+    };
+    match errno {
+        Some(libc::EPERM) | Some(libc::EACCES) => CanError::FlushRefused {
+            why: "link down/up needs CAP_NET_ADMIN (deploy/kprl.service grants it)",
+        },
+        Some(libc::ENODEV) => CanError::Down,
+        Some(code) => CanError::Io { op, code },
+        None => CanError::Io { op, code: -1 },
     }
 }
 
@@ -197,6 +219,36 @@ impl<C: Clock> CanBus for SocketCanBus<C> {
 
     fn discard_pending_tx(&mut self) -> usize {
         0
+    }
+
+    fn flush_link(&mut self) -> Result<usize, CanError> {
+        use std::os::fd::AsRawFd;
+        let link = socketcan::nl::CanInterface::open(&self.iface)
+            .map_err(|e| netlink_to_can("link lookup", &e))?;
+        link.bring_down()
+            .map_err(|e| netlink_to_can("link down", &e))?;
+        link.bring_up().map_err(|e| netlink_to_can("link up", &e))?;
+        // The raw socket stays bound across down/up, but the down left ENETDOWN pending on
+        // it; reading SO_ERROR clears it, so the next call does not report the link gone.
+        let mut err: libc::c_int = 0;
+        let mut len = core::mem::size_of::<libc::c_int>() as libc::socklen_t;
+        // SAFETY: a valid socket fd and an int-sized out buffer with its length.
+        unsafe {
+            libc::getsockopt(
+                self.sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_ERROR,
+                (&mut err as *mut libc::c_int).cast(),
+                &mut len,
+            );
+        }
+        if self.state == BusState::BusOff {
+            self.stats.restart_count += 1;
+        }
+        self.state = BusState::ErrorActive;
+        self.stats.link_flushes += 1;
+        // The kernel does not say how many frames the down dropped.
+        Ok(0)
     }
 }
 

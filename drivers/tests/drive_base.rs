@@ -412,11 +412,13 @@ fn host_watchdog_stops_instead_of_resuming_a_stale_motion() {
 
 #[test]
 fn bus_off_is_an_error_and_the_first_frames_after_restart_are_stops() {
-    let (mut d, t0) = rig_with(
-        OdriveConfig::default(),
-        InProcConfig::default(),
-        Duration::from_secs(2),
-    );
+    // Our own queue is reachable here (discard_pending_tx), and no link flush is asked for:
+    // the stop waits for the controller's restart.
+    let cfg = OdriveConfig {
+        flush_link_on_bus_off: false,
+        ..OdriveConfig::default()
+    };
+    let (mut d, t0) = rig_with(cfg, InProcConfig::default(), Duration::from_secs(2));
     d.execute(Action::Forward).unwrap();
     let mut t = t0;
     for _ in 0..20 {
@@ -461,6 +463,104 @@ fn bus_off_is_an_error_and_the_first_frames_after_restart_are_stops() {
     );
     // Recoverable once the bus is back.
     d.base.recover(t + Duration::from_millis(100)).unwrap();
+}
+
+/// Forward motion with setpoints waiting in a kernel-owned queue, then bus-off on the host
+/// controller. Returns the error and the time of the fault.
+fn bus_off_with_a_kernel_queue(d: &mut SimCanDrive, t0: Instant) -> (HalError, Instant) {
+    d.execute(Action::Forward).unwrap();
+    let mut t = t0;
+    for _ in 0..20 {
+        t = t + Duration::from_millis(10);
+        d.poll_motion(t).unwrap();
+    }
+    assert!(
+        d.bus().pending_tx(host(d)) > 0,
+        "setpoints wait in the queue"
+    );
+    assert_eq!(d.base.bus_mut().discard_pending_tx(), 0, "out of our reach");
+    d.bus().inject_bus_off(host(d));
+    let err = d.poll_motion(t).unwrap_err();
+    assert_eq!(
+        err,
+        HalError::Disconnected {
+            what: "CAN bus (controller bus-off)"
+        }
+    );
+    (err, t)
+}
+
+fn kernel_queue(link_flush_permitted: bool) -> InProcConfig {
+    InProcConfig {
+        kernel_tx_queue: true,
+        link_flush_permitted,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn with_a_kernel_queue_bus_off_flushes_the_link_so_the_stop_is_the_first_frame() {
+    let (mut d, t0) = rig_with(
+        OdriveConfig::default(),
+        kernel_queue(true),
+        Duration::from_secs(2),
+    );
+    let (_, t) = bus_off_with_a_kernel_queue(&mut d, t0);
+    let c = d.base.counters();
+    assert_eq!((c.link_flushes, c.link_flush_failures), (1, 0));
+    assert!(
+        d.base.bus().stats().tx_discarded > 0,
+        "the flush dropped them"
+    );
+    d.advance_to(t + MS);
+    let frames = host_frames_after(&d, t);
+    assert_stop_first(&frames, d.base.config(), t);
+    assert!(
+        frames.iter().skip(1).all(|(_, m, _)| is_zero_vel(m)),
+        "no stale setpoint after the stop: {frames:?}"
+    );
+    d.advance_to(t + Duration::from_millis(100));
+    assert_eq!(
+        (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
+        (0.0, 0.0)
+    );
+}
+
+#[test]
+fn without_the_capability_stale_setpoints_go_out_after_restart_and_the_stop_follows() {
+    // What the flush prevents, shown on the same queue: no CAP_NET_ADMIN.
+    let (mut d, t0) = rig_with(
+        OdriveConfig::default(),
+        kernel_queue(false),
+        Duration::from_secs(2),
+    );
+    let (err, mut t) = bus_off_with_a_kernel_queue(&mut d, t0);
+    assert_eq!(d.base.counters().link_flush_failures, 1);
+    assert_eq!(d.stop(), Err(err), "stop cannot go out while bus-off");
+    t = t + Duration::from_millis(50);
+    d.advance_to(t);
+    d.bus().restart(host(&d));
+    let _ = d.bus().take_log();
+    let restarted = d.now();
+    t = t + Duration::from_millis(10);
+    let _ = d.poll_motion(t);
+    d.advance_to(t + MS);
+    let frames = host_frames_after(&d, restarted);
+    let first_zero = frames
+        .iter()
+        .position(|(_, m, _)| is_zero_vel(m))
+        .expect("the stop goes out");
+    assert!(
+        frames[..first_zero]
+            .iter()
+            .any(|(_, m, _)| matches!(m, Msg::SetInputVel { vel_rev_s, .. } if *vel_rev_s != 0.0)),
+        "the kernel's stale setpoints precede the stop: {frames:?}"
+    );
+    d.advance_to(t + Duration::from_millis(100));
+    assert_eq!(
+        (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
+        (0.0, 0.0)
+    );
 }
 
 #[test]

@@ -147,6 +147,10 @@ pub struct CanConfig {
     /// The loop-stall guard thread sends the stop when the loop has not called the drive
     /// base for this long while the wheels are commanded to move.
     pub stall_guard_ms: i64,
+    /// On bus-off, take the CAN link down and up before sending the stop, so setpoints the
+    /// kernel queued before the fault are dropped instead of going out ahead of it. Needs
+    /// `CAP_NET_ADMIN` (deploy/kprl.service grants it); without it kprl-run warns at start.
+    pub flush_link_on_bus_off: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -274,6 +278,7 @@ impl Default for CanConfig {
             stop_settle_ms: 500,
             // Well inside the 250 ms drive watchdog, and 5 motion polls / 5 command periods.
             stall_guard_ms: 100,
+            flush_link_on_bus_off: true,
         }
     }
 }

@@ -94,6 +94,7 @@ fn main() -> anyhow::Result<()> {
             tx_queue_len: 1000,
             rx_queue_len: 4096,
             bitrate: 500_000,
+            ..InProcConfig::default()
         },
         clock.clone(),
     );

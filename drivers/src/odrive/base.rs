@@ -64,6 +64,11 @@ use runtime::msg::{Action, BaseStatus, Instant, MotionReport};
 ///   the wheel would coast) follows the zero-velocity stop once the encoder estimates say the
 ///   wheel stopped, and at the latest after this.
 /// - `stopped_speed_mps`: a wheel slower than this counts as stopped.
+/// - `flush_link_on_bus_off`: on bus-off, take the link down and up ([`CanBus::flush_link`])
+///   before the stop, so frames queued before the fault (in the kernel, where
+///   `discard_pending_tx` cannot reach) are dropped and the stop is the first thing on the
+///   wire. Refused (no `CAP_NET_ADMIN`): counted, and the stop waits for the kernel's
+///   `restart-ms` behind whatever the kernel still holds.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OdriveConfig {
     pub left_node: u8,
@@ -84,6 +89,7 @@ pub struct OdriveConfig {
     pub drive_watchdog: DriveWatchdogSetup,
     pub stop_settle_timeout: Duration,
     pub stopped_speed_mps: f64,
+    pub flush_link_on_bus_off: bool,
 }
 
 /// Endpoint ids of the two watchdog properties, with the firmware version (and board) they
@@ -147,6 +153,7 @@ impl Default for OdriveConfig {
             // wheel that something else holds.
             stop_settle_timeout: Duration::from_millis(500),
             stopped_speed_mps: 0.01,
+            flush_link_on_bus_off: true,
         }
     }
 }
@@ -387,6 +394,10 @@ pub struct BaseCounters {
     pub faults: u64,
     pub watchdog_expirations: u64,
     pub would_block: u64,
+    /// Bus-offs answered by taking the link down and up (stale queued frames dropped).
+    pub link_flushes: u64,
+    /// Link flushes the transport refused or failed (e.g. no `CAP_NET_ADMIN`).
+    pub link_flush_failures: u64,
 }
 
 /// The CAN drive base. See the module docs.
@@ -409,6 +420,8 @@ pub struct OdriveBase<B: CanBus> {
     stop_is_last: bool,
     watchdog: CommandWatchdog,
     counters: BaseCounters,
+    /// A link flush was tried since the last start (see `flush_link_after_bus_off`).
+    link_flush_tried: bool,
     guard: Option<GuardLink>,
     /// The drive watchdog as read back from both drives (set once verified).
     verified_watchdog: Option<Duration>,
@@ -442,6 +455,7 @@ impl<B: CanBus> OdriveBase<B> {
             stop_is_last: false,
             watchdog: CommandWatchdog::new(cfg.command_timeout),
             counters: BaseCounters::default(),
+            link_flush_tried: false,
             guard: None,
             verified_watchdog: None,
             drop_clock: None,
@@ -580,6 +594,7 @@ impl<B: CanBus> OdriveBase<B> {
     pub fn start(&mut self, now: Instant) -> Result<(), HalError> {
         self.now = now;
         self.flush_pending_stop()?;
+        self.link_flush_tried = false;
         self.left.idle_sent = false;
         self.right.idle_sent = false;
         if let DriveWatchdogSetup::Configure { .. } = self.cfg.drive_watchdog {
@@ -814,6 +829,9 @@ impl<B: CanBus> OdriveBase<B> {
     fn send_stop(&mut self) -> Result<(), CanError> {
         self.stop_pending = true;
         self.bus.discard_pending_tx();
+        if self.bus.state() == BusState::BusOff {
+            self.flush_link_after_bus_off();
+        }
         let zero = Msg::SetInputVel {
             vel_rev_s: 0.0,
             torque_ff_nm: 0.0,
@@ -828,6 +846,19 @@ impl<B: CanBus> OdriveBase<B> {
         self.stop_is_last = true;
         self.counters.stops_sent += 1;
         Ok(())
+    }
+
+    /// Once per bus-off, if configured: link down and up, so the stop that follows is the
+    /// first frame on the wire. Once is enough: after it only stops are queued.
+    fn flush_link_after_bus_off(&mut self) {
+        if !self.cfg.flush_link_on_bus_off || self.link_flush_tried {
+            return;
+        }
+        self.link_flush_tried = true;
+        match self.bus.flush_link() {
+            Ok(_) => self.counters.link_flushes += 1,
+            Err(_) => self.counters.link_flush_failures += 1,
+        }
     }
 
     fn flush_pending_stop(&mut self) -> Result<(), HalError> {

@@ -149,6 +149,17 @@ pub fn run(
     }
     match target {
         Target::Robot { iface } => {
+            match kprl::robot_io::link_flush_warning(cfg, iface) {
+                Some(w) => r.fail("link flush", ExitKind::Config, w),
+                None => r.ok(
+                    "link flush",
+                    if cfg.can.flush_link_on_bus_off {
+                        "CAP_NET_ADMIN held: a bus-off is answered by link down/up, then the stop"
+                    } else {
+                        "off (can.flush_link_on_bus_off = false)"
+                    },
+                ),
+            }
             match drivers::socketcan_bus::SocketCanBus::open(iface, clock.clone()) {
                 Ok(bus) => check_drives(&mut r, bus, ocfg, setup.is_some(), &clock),
                 Err(e) => r.fail("can", ExitKind::Hardware, e),

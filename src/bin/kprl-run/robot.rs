@@ -133,6 +133,9 @@ pub fn run(
     base.set_stall_guard(link);
     base.set_drop_clock(Box::new(clock.clone()));
     eprintln!("kprl-run: {wd_note}");
+    if let Some(w) = kprl::robot_io::link_flush_warning(cfg, iface) {
+        eprintln!("kprl-run: warning: {w}");
+    }
     start_base(&mut base, &clock).map_err(|e| {
         let _ = base.shutdown();
         Failure::hardware(anyhow!("{iface}: drive start-up failed: {e}; check node ids {} and {}, power and bus termination", cfg.can.left_node_id, cfg.can.right_node_id))
