@@ -126,6 +126,13 @@ impl<C: Clock> SocketCanBus<C> {
         })
     }
 
+    fn leave_bus_off(&mut self) {
+        if self.state == BusState::BusOff {
+            self.state = BusState::ErrorActive;
+            self.stats.restart_count += 1;
+        }
+    }
+
     pub fn iface(&self) -> &str {
         &self.iface
     }
@@ -184,6 +191,15 @@ impl<C: Clock> CanBus for SocketCanBus<C> {
                         Ok(None)
                     };
                 }
+                Err(e) if e.raw_os_error() == Some(libc::ENETDOWN) => {
+                    // Every raw socket on the interface gets this once when the link goes
+                    // down, e.g. for another handle's `flush_link`. Taking the link down
+                    // resets the controller, so a bus-off seen before it is over (a new one
+                    // comes as a new error frame); otherwise this handle would refuse to send
+                    // for good, with no restart frame to clear it.
+                    self.leave_bus_off();
+                    return Err(CanError::Down);
+                }
                 Err(e) => return Err(io_to_can("receive", &e)),
             };
             if f.is_error_frame() {
@@ -195,6 +211,9 @@ impl<C: Clock> CanBus for SocketCanBus<C> {
                 // kprl speaks 11-bit ids only; someone else's 29-bit traffic is not ours.
                 continue;
             }
+            // A frame from the bus means the controller is on it again (after a link flush
+            // no restart error frame comes).
+            self.leave_bus_off();
             let id = (f.raw_id() & 0x7FF) as u16;
             let out = if f.is_remote_frame() {
                 CanFrame::remote(id, f.dlc().min(8) as u8)
@@ -242,10 +261,7 @@ impl<C: Clock> CanBus for SocketCanBus<C> {
                 &mut len,
             );
         }
-        if self.state == BusState::BusOff {
-            self.stats.restart_count += 1;
-        }
-        self.state = BusState::ErrorActive;
+        self.leave_bus_off();
         self.stats.link_flushes += 1;
         // The kernel does not say how many frames the down dropped.
         Ok(0)
