@@ -317,6 +317,21 @@ mod tests {
     }
 
     #[test]
+    fn v05_runs_only_with_the_operators_acknowledgement_that_usb_configured_the_watchdog() {
+        let cfg = can_config("[can]\nprotocol = \"odrive-v0.5\"\n");
+        for drives in [Drives::Robot, Drives::Simulated] {
+            let e = drive_watchdog_setup(&cfg, drives).unwrap_err().to_string();
+            assert!(e.contains("cannot write the drives' watchdog"), "{e}");
+            assert!(e.contains("can.watchdog_preconfigured = true"), "{e}");
+            assert!(e.contains("watchdog_timeout = 0.250"), "{e}");
+        }
+        let cfg = can_config("[can]\nprotocol = \"odrive-v0.5\"\nwatchdog_preconfigured = true\n");
+        let (setup, note) = drive_watchdog_setup(&cfg, Drives::Robot).unwrap();
+        assert_eq!(setup, DriveWatchdogSetup::Unmanaged);
+        assert!(note.contains("acknowledgement"), "{note}");
+    }
+
+    #[test]
     fn png_goal_is_loaded_and_resized() {
         let dir = std::env::temp_dir().join(format!("kprl-goal-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -251,6 +251,23 @@ fn default_run_uses_xfeat_and_the_shipped_policy() {
     assert!(so.contains("extractor  xfeat"), "{so}");
     assert!(so.contains("policy     keypointrl"), "{so}");
     assert!(!so.contains("PLACEHOLDER"), "{so}");
+    // The summary names the files loaded, by path and hash, not only the names inside them.
+    let shipped =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/policy/keypointrl.onnx");
+    let sum = Command::new("sha256sum").arg(&shipped).output().unwrap();
+    let sum = String::from_utf8_lossy(&sum.stdout);
+    let sum = sum.split_whitespace().next().unwrap();
+    assert!(
+        so.lines().any(|l| l.starts_with("model file ")
+            && l.contains("models/policy/keypointrl.onnx")
+            && l.contains(&format!("(sha256 {sum})"))),
+        "{so}"
+    );
+    assert!(
+        so.lines()
+            .any(|l| l.starts_with("model file ") && l.contains("xfeat")),
+        "{so}"
+    );
     // `control.action_selection = "auto"`: the trained policy is sampled, as evaluated.
     assert!(
         so.contains("(actions sampled from its logits, seed 0)"),
@@ -507,4 +524,35 @@ fn training_keeps_snapshots_that_export() {
         assert!(first.join(f).is_file(), "{f}: {}", stderr(&o));
     }
     let _ = std::fs::remove_dir_all(&d);
+}
+
+#[test]
+fn a_sim_fault_past_the_last_step_is_refused_saying_it_would_never_fire() {
+    let o = kprl_run(&[
+        "--backend",
+        "sim",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "10",
+        "--sim-fault",
+        "model-error@11",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("--sim-fault model-error@11"), "{e}");
+    assert!(e.contains("at most 10 steps"), "{e}");
+    assert!(e.contains("never reached; nothing was injected"), "{e}");
+    // The last step is still reachable.
+    let o = kprl_run(&[
+        "--backend",
+        "sim",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "10",
+        "--sim-fault",
+        "model-error@10",
+    ]);
+    assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
 }

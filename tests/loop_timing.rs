@@ -72,7 +72,9 @@ struct SpyBase<D> {
 
 impl<D: DriveBase> DriveBase for SpyBase<D> {
     fn execute(&mut self, action: Action) -> Result<(), HalError> {
-        self.log.borrow_mut().push(Event::Execute(self.clock.now(), action));
+        self.log
+            .borrow_mut()
+            .push(Event::Execute(self.clock.now(), action));
         self.inner.execute(action)
     }
     fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {

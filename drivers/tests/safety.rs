@@ -149,6 +149,47 @@ fn wrong_endpoint_ids_or_firmware_are_refused_and_nothing_arms() {
     }
 }
 
+/// The version and the ids are right, but the right drive keeps another watchdog timeout
+/// than the one written (its firmware clamps it): the read-back differs and nothing arms.
+#[test]
+fn a_watchdog_read_back_that_differs_from_the_write_is_refused_and_nothing_arms() {
+    let cfg = OdriveConfig {
+        drive_watchdog: DriveWatchdogSetup::Configure {
+            timeout: Duration::from_millis(250),
+            endpoints: sim_ids(),
+        },
+        ..OdriveConfig::default()
+    };
+    let right = cfg.right_node;
+    let mut d = SimCanDrive::with(cfg, InProcConfig::default(), |n| SimNodeConfig {
+        watchdog_timeout: None,
+        watchdog_timeout_stored_s: (n.get() == right).then_some(1.0),
+        ..SimNodeConfig::new(n)
+    })
+    .unwrap();
+    d.bus().record();
+    let err = d.start_and_wait(Instant::ZERO).unwrap_err();
+    let text = err.to_string();
+    assert!(text.contains("read-back differs"), "{text}");
+    assert!(text.contains("refusing to drive"), "{text}");
+    // The write went out (to both), the read-back came, and neither axis armed.
+    let sdo = d.bus().take_log();
+    assert!(
+        sdo.iter().any(|(_, f)| f.id() & 0x1F == 0x004),
+        "RxSdo sent"
+    );
+    assert!(
+        sdo.iter().any(|(_, f)| f.id() & 0x1F == 0x005),
+        "TxSdo answered"
+    );
+    assert_eq!(d.pair.right.watchdog(), Some(Duration::from_secs(1)));
+    assert!(!d.base.is_ready());
+    for n in [&d.pair.left, &d.pair.right] {
+        assert_eq!(n.axis_state(), axis_state::IDLE, "never armed");
+    }
+    assert!(d.base.execute(Action::Forward).is_err());
+}
+
 /// The drives are not the same build: the right one is an ODrive Micro on the same firmware
 /// (its ids name other properties), or it is silent. Neither drive gets an RxSdo: the
 /// writes wait for both version answers, and both must be the ids' own build.

@@ -91,6 +91,10 @@ pub struct SimNodeConfig {
     /// `vel_limit` in turns/s: setpoints are clamped to it.
     pub vel_limit: f64,
     pub bus_voltage: f32,
+    /// A v0.6 node stores this in `watchdog_timeout` whatever is written (a firmware that
+    /// clamps the setting, or one locked by another tool), so the host's read-back differs;
+    /// `None`: it stores what is written.
+    pub watchdog_timeout_stored_s: Option<f32>,
 }
 
 /// ODrive's default `heartbeat_msg_rate_ms`: 100.
@@ -111,6 +115,7 @@ impl SimNodeConfig {
             vel_ramp_rate: 20.0,
             vel_limit: 10.0,
             bus_voltage: 24.0,
+            watchdog_timeout_stored_s: None,
         }
     }
 }
@@ -345,7 +350,7 @@ impl<B: CanBus> SimOdriveNode<B> {
                     if endpoint == fw.watchdog_timeout_id {
                         let t = f32::from_bits(value);
                         if t.is_finite() && t >= 0.0 {
-                            self.wd_timeout_s = t;
+                            self.wd_timeout_s = self.cfg.watchdog_timeout_stored_s.unwrap_or(t);
                             self.sdo_writes += 1;
                         }
                     } else if endpoint == fw.enable_watchdog_id {
