@@ -52,10 +52,13 @@ pub enum SimFaultKind {
     /// The right ODrive drops off the bus mid-motion during step K (power or cable lost: it
     /// goes silent and its wheel coasts) (needs `--via-can`).
     AxisLost,
+    /// One CAN send of the host fails with an I/O error (`EIO`, as from a failing USB
+    /// adapter) mid-motion during step K; the bus itself stays up (needs `--via-can`).
+    CanError,
 }
 
 impl SimFaultKind {
-    pub const ALL: [SimFaultKind; 9] = [
+    pub const ALL: [SimFaultKind; 10] = [
         SimFaultKind::CameraTimeout,
         SimFaultKind::ModelError,
         SimFaultKind::Overrun,
@@ -65,6 +68,7 @@ impl SimFaultKind {
         SimFaultKind::Stall,
         SimFaultKind::BusOff,
         SimFaultKind::AxisLost,
+        SimFaultKind::CanError,
     ];
 
     pub fn name(self) -> &'static str {
@@ -78,6 +82,7 @@ impl SimFaultKind {
             SimFaultKind::Stall => "stall",
             SimFaultKind::BusOff => "bus-off",
             SimFaultKind::AxisLost => "axis-lost",
+            SimFaultKind::CanError => "can-error",
         }
     }
 
@@ -91,6 +96,7 @@ impl SimFaultKind {
                 | SimFaultKind::Stall
                 | SimFaultKind::BusOff
                 | SimFaultKind::AxisLost
+                | SimFaultKind::CanError
         )
     }
 }
@@ -426,6 +432,14 @@ impl ViaCanBase {
                 SimFaultKind::BusOff,
                 t,
                 "the host's CAN controller goes bus-off mid-motion (the kernel would restart it in 100 ms)",
+            );
+        } else if plan.due(SimFaultKind::CanError) {
+            let host = self.drive.base.bus().id();
+            self.drive.bus().fail_next_send(host, libc::EIO);
+            plan.fire(
+                SimFaultKind::CanError,
+                t,
+                "the host's next CAN send fails with EIO mid-motion (the bus stays up)",
             );
         } else if plan.due(SimFaultKind::AxisLost) {
             self.drive.pair.right.set_offline(true);

@@ -489,6 +489,17 @@ fn bus_off(mode: Mode) -> Row {
     )
 }
 
+fn can_error(mode: Mode) -> Row {
+    check(
+        "CAN send error (EIO once, bus up)",
+        "can-error",
+        &[],
+        3,
+        "base stopped: drive base: CAN send: os error 5",
+        mode,
+    )
+}
+
 fn axis_lost(mode: Mode) -> Row {
     check(
         "one axis lost (right ODrive silent)",
@@ -546,6 +557,11 @@ fn stalled_loop_exit_3_drive_watchdog_disarms_both_axes() {
 #[test]
 fn bus_off_exit_3_the_link_is_flushed_and_the_stop_goes_out_first_at_once() {
     assert_mid_motion(&bus_off(Mode::SimClock));
+}
+
+#[test]
+fn a_failed_can_send_exit_3_stops_both_axes_within_one_period() {
+    assert_mid_motion(&can_error(Mode::SimClock));
 }
 
 #[test]
@@ -639,6 +655,7 @@ fn reaction_time_table() {
         rows.push(stall(mode));
         rows.push(bus_off(mode));
         rows.push(axis_lost(mode));
+        rows.push(can_error(mode));
     }
     for r in &rows {
         // One line per fault for scripts/fault_table.sh (docs/safety.md).

@@ -174,7 +174,15 @@ impl CanError {
             CanError::Down => HalError::Disconnected {
                 what: "CAN interface",
             },
-            CanError::Io { op, code } => HalError::Io { what: op, code },
+            // Name the bus in the HAL error: "send" alone does not say what failed.
+            CanError::Io { op, code } => HalError::Io {
+                what: match op {
+                    "send" => "CAN send",
+                    "receive" => "CAN receive",
+                    _ => "CAN I/O",
+                },
+                code,
+            },
             CanError::FlushRefused { why } => HalError::Disconnected { what: why },
         }
     }

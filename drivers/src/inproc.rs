@@ -83,6 +83,8 @@ struct Port {
     rx: VecDeque<CanFrame>,
     state: BusState,
     stats: BusStats,
+    /// The next `try_send` fails with this OS error ([`InProcBus::fail_next_send`]).
+    fail_next_send: Option<i32>,
 }
 
 struct InFlight {
@@ -192,6 +194,7 @@ impl InProcBus {
             rx: VecDeque::with_capacity(rx_len.min(4096)),
             state: BusState::ErrorActive,
             stats: BusStats::default(),
+            fail_next_send: None,
         };
         g.ports.push(port);
         InProcPort {
@@ -303,6 +306,12 @@ impl InProcBus {
         }
         p.stats.error_frames += 1;
         p.state = BusState::ErrorActive;
+    }
+
+    /// Makes `port`'s next send fail with OS error `code` (e.g. `EIO` from a failing USB
+    /// adapter); the frame is not queued. Later sends work again.
+    pub fn fail_next_send(&self, port: PortId, code: i32) {
+        self.lock().ports[port.0].fail_next_send = Some(code);
     }
 
     /// Sets a port's error state directly (error-warning / error-passive injection).
@@ -451,6 +460,9 @@ impl CanBus for InProcPort {
         }
         if p.state == BusState::BusOff {
             return Err(CanError::BusOff);
+        }
+        if let Some(code) = p.fail_next_send.take() {
+            return Err(CanError::Io { op: "send", code });
         }
         if p.tx.len() >= cap {
             p.stats.tx_would_block += 1;

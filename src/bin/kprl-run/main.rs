@@ -104,7 +104,8 @@ struct Args {
     /// safety layers: `camera-timeout`, `model-error`, `overrun` (that step's extraction takes
     /// L + 5 ms; pair with --overrun-policy stop), and with --via-can, mid-motion,
     /// `heartbeat-error` (right ODrive axis error), `panic`, `sigint` (the process signals
-    /// itself). Each injection is announced on stderr with its time. Repeatable: each fault
+    /// itself), `stall` (the loop hangs 1 s), `bus-off` (the host's controller), `axis-lost`
+    /// (the right ODrive goes silent), `can-error` (one send fails with EIO). Each injection is announced on stderr with its time. Repeatable: each fault
     /// fires once (e.g. `--sim-fault overrun@5 --sim-fault heartbeat-error@12`).
     #[arg(long, value_name = "KIND@STEP")]
     sim_fault: Vec<kprl::via_can::SimFault>,
