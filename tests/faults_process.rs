@@ -424,7 +424,8 @@ fn overrun(mode: Mode) -> Row {
         "overrun",
         &["--overrun-policy", "stop"],
         4,
-        "base stopped: deadline overrun",
+        // Counted from 1 as --sim-fault counts; STEP falls in the first episode.
+        &format!("base stopped: deadline overrun at step {STEP} of the episode (counted from 1)"),
         mode,
     )
 }
