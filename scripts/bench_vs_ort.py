@@ -17,7 +17,8 @@ onnxruntime: intra_op_num_threads=1, ORT_SEQUENTIAL, graph_optimization_level OR
 Share of peak: the file's multiply-add FLOPs (2 x MACs of Conv, MatMul, Gemm and GRU, from
 the ONNX graph with its static shapes; element-wise ops not counted; for an int8 file the
 same MACs, so its share is f32-equivalent) over the runtime's median CPU time, over one
-thread's f32 FMA peak measured in the same run (`kprl-bench peak`, best of 15).
+thread's f32 FMA peak measured in the same run (`kprl-bench peak`, best of 15, with the
+widest FMA the CPU has: AVX-512F where present, else AVX2).
 Needs: pip install -r scripts/requirements-ci.txt (and onnx); cargo build --release.
 """
 import argparse

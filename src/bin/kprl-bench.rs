@@ -118,8 +118,9 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// One thread's f32 peak: an AVX2 FMA loop of 12 independent chains (enough to fill
-    /// both FMA pipes at FMA latency 4), the best GFLOP/s of --reps runs of thread CPU time.
+    /// One thread's f32 peak: an FMA loop of 12 independent chains (enough to fill both FMA
+    /// pipes at FMA latency 4) in AVX2 and, where the CPU has it, AVX-512F; the best GFLOP/s
+    /// of --reps runs of thread CPU time, of the wider one.
     /// The base of the share-of-peak figures in `scripts/bench_vs_ort.py`.
     Peak {
         #[arg(long, default_value_t = 15)]
@@ -769,21 +770,46 @@ fn peak(reps: usize, json: bool) -> Result<()> {
             "this CPU has no AVX2 + FMA: no peak loop for it"
         );
         const ITERS: u64 = 4_000_000;
-        let mut best = 0.0f64;
+        // The widest FMA the CPU has sets the peak: onnxruntime uses AVX-512 where it exists,
+        // and an AVX2-only peak would put it above 100 %.
+        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+        let mut best = [0.0f64; 2];
         let mut sink = 0.0f32;
         for _ in 0..reps.max(1) {
-            let c0 = kprl::bench::thread_cpu_ns();
-            // SAFETY: AVX2 and FMA are present (checked above).
-            sink += unsafe { fma_chains(ITERS) };
-            let dt = kprl::bench::thread_cpu_ns().saturating_sub(c0).max(1) as f64;
-            // 12 chains x 8 lanes x 2 FLOP per iteration.
-            best = best.max((ITERS * 12 * 8 * 2) as f64 / dt);
+            for (wide, best) in best.iter_mut().enumerate() {
+                if wide == 1 && !avx512 {
+                    continue;
+                }
+                let c0 = kprl::bench::thread_cpu_ns();
+                // SAFETY: AVX2 + FMA checked above, AVX-512F just now.
+                sink += unsafe {
+                    if wide == 1 {
+                        fma_chains_avx512(ITERS)
+                    } else {
+                        fma_chains(ITERS)
+                    }
+                };
+                let dt = kprl::bench::thread_cpu_ns().saturating_sub(c0).max(1) as f64;
+                // 12 chains x (8 or 16) lanes x 2 FLOP per iteration.
+                let lanes = if wide == 1 { 16 } else { 8 };
+                *best = best.max((ITERS * 12 * lanes * 2) as f64 / dt);
+            }
         }
         std::hint::black_box(sink);
+        let peak = best[0].max(best[1]);
         if json {
-            println!("{}", json!({"gflops": best, "reps": reps}));
+            println!(
+                "{}",
+                json!({"gflops": peak, "avx2_gflops": best[0],
+                       "avx512_gflops": avx512.then_some(best[1]), "reps": reps})
+            );
+        } else if avx512 {
+            println!(
+                "f32 FMA peak, one thread: {peak:.1} GFLOP/s (best of {reps}; AVX2 + FMA {:.1}, AVX-512F {:.1})",
+                best[0], best[1]
+            );
         } else {
-            println!("f32 FMA peak, one thread: {best:.1} GFLOP/s (best of {reps}, AVX2 + FMA)");
+            println!("f32 FMA peak, one thread: {peak:.1} GFLOP/s (best of {reps}, AVX2 + FMA; no AVX-512F)");
         }
         Ok(())
     }
@@ -792,6 +818,25 @@ fn peak(reps: usize, json: bool) -> Result<()> {
         let _ = (reps, json);
         anyhow::bail!("kprl-bench peak has an x86-64 loop only")
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_chains_avx512(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let m = _mm512_set1_ps(0.999_999);
+    let b = _mm512_set1_ps(1e-7);
+    let mut a = [_mm512_set1_ps(1.0); 12];
+    for _ in 0..iters {
+        for v in a.iter_mut() {
+            *v = _mm512_fmadd_ps(*v, m, b);
+        }
+    }
+    let mut s = _mm512_setzero_ps();
+    for v in a {
+        s = _mm512_add_ps(s, v);
+    }
+    _mm512_reduce_add_ps(s)
 }
 
 #[cfg(target_arch = "x86_64")]
