@@ -373,3 +373,40 @@ fn imitation_probe_fits_expert_rollouts() {
     );
     assert!((0.0..=1.0).contains(&last.val_acc) && last.val_ce.is_finite());
 }
+
+/// PPO alone, from scratch, learns the task when its input holds the goal pose (the
+/// privileged row, not deployable) and the reward is Habitat's dense one. A learner check
+/// that can fail: a sign error in GAE or the clipped objective, or a sequence batch out of
+/// step with the rollout, keeps the success rate at the untrained policy's. On the full setup
+/// (`kprl-train --variant local-only --privileged-goal --reward dense --seed 1`, XFeat, 8
+/// environments) training success was 0.16 at 10k frames, 0.62 at 41k and 0.93 at 101k.
+#[test]
+fn ppo_alone_learns_the_task_when_the_goal_pose_is_in_its_input() {
+    let mut cfg = config(FRAMES, 0);
+    cfg.arch = PolicyArch::new(
+        PatchExtractor::new(160, 120).global_dim(),
+        Fusion::LocalOnly,
+    );
+    cfg.env.privileged_goal = true;
+    cfg.env.reward = RewardKind::Dense;
+    cfg.lr = 1e-3;
+    cfg.lr_final = 1e-3;
+    const FRAMES: u64 = 40_960;
+    let mut t = Trainer::new(cfg, scenes(), factory(), None).unwrap();
+    let mut stats = Vec::new();
+    while !t.done() {
+        stats.push(t.update().unwrap());
+    }
+    let first = stats.iter().find(|s| s.episodes >= 20).unwrap();
+    let last = stats.last().unwrap();
+    eprintln!(
+        "privileged goal + dense reward: training success {:.2} at {} frames, {:.2} at {} ({} episodes)",
+        first.success_rate, first.frames, last.success_rate, last.frames, last.episodes
+    );
+    assert!(
+        last.success_rate >= 0.5 && last.success_rate >= first.success_rate + 0.2,
+        "PPO did not learn: {:.2} -> {:.2}",
+        first.success_rate,
+        last.success_rate
+    );
+}
