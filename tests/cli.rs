@@ -528,31 +528,26 @@ fn training_keeps_snapshots_that_export() {
 
 #[test]
 fn a_sim_fault_past_the_last_step_is_refused_saying_it_would_never_fire() {
-    let o = kprl_run(&[
-        "--backend",
-        "sim",
-        "--episodes",
-        "1",
-        "--max-steps",
-        "10",
-        "--sim-fault",
-        "model-error@11",
-    ]);
+    let model_error_at = |step: u32| {
+        let fault = format!("model-error@{step}");
+        kprl_run(&[
+            "--backend",
+            "sim",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "10",
+            "--sim-fault",
+            &fault,
+        ])
+    };
+    let o = model_error_at(11);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("--sim-fault model-error@11"), "{e}");
     assert!(e.contains("at most 10 steps"), "{e}");
     assert!(e.contains("never reached; nothing was injected"), "{e}");
     // The last step is still reachable.
-    let o = kprl_run(&[
-        "--backend",
-        "sim",
-        "--episodes",
-        "1",
-        "--max-steps",
-        "10",
-        "--sim-fault",
-        "model-error@10",
-    ]);
+    let o = model_error_at(10);
     assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
 }

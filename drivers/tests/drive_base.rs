@@ -62,6 +62,13 @@ fn host_frames_after(d: &SimCanDrive, after: Instant) -> Vec<(u8, Msg, Instant)>
         .collect()
 }
 
+fn assert_both_wheels_at_zero(d: &SimCanDrive) {
+    assert_eq!(
+        (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
+        (0.0, 0.0)
+    );
+}
+
 fn is_zero_vel(m: &Msg) -> bool {
     matches!(m, Msg::SetInputVel { vel_rev_s, .. } if *vel_rev_s == 0.0)
 }
@@ -201,10 +208,7 @@ fn stop_reaches_both_axes_before_any_queued_setpoint() {
         (d.pair.left.input_vel(), d.pair.right.input_vel()),
         (0.0, 0.0)
     );
-    assert_eq!(
-        (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
-        (0.0, 0.0)
-    );
+    assert_both_wheels_at_zero(&d);
     assert!(!d.status().moving);
     // stop() is safe to repeat.
     d.stop().unwrap();
@@ -457,10 +461,7 @@ fn bus_off_is_an_error_and_the_first_frames_after_restart_are_stops() {
         "no stale setpoints: {frames:?}"
     );
     d.advance_to(t + Duration::from_millis(100));
-    assert_eq!(
-        (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
-        (0.0, 0.0)
-    );
+    assert_both_wheels_at_zero(&d);
     // Recoverable once the bus is back.
     d.base.recover(t + Duration::from_millis(100)).unwrap();
 }
@@ -520,10 +521,7 @@ fn with_a_kernel_queue_bus_off_flushes_the_link_so_the_stop_is_the_first_frame()
         "no stale setpoint after the stop: {frames:?}"
     );
     d.advance_to(t + Duration::from_millis(100));
-    assert_eq!(
-        (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
-        (0.0, 0.0)
-    );
+    assert_both_wheels_at_zero(&d);
 }
 
 #[test]
@@ -557,10 +555,7 @@ fn without_the_capability_stale_setpoints_go_out_after_restart_and_the_stop_foll
         "the kernel's stale setpoints precede the stop: {frames:?}"
     );
     d.advance_to(t + Duration::from_millis(100));
-    assert_eq!(
-        (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
-        (0.0, 0.0)
-    );
+    assert_both_wheels_at_zero(&d);
 }
 
 #[test]
