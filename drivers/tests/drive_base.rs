@@ -491,21 +491,19 @@ fn bus_off_with_a_kernel_queue(d: &mut SimCanDrive, t0: Instant) -> (HalError, I
     (err, t)
 }
 
-fn kernel_queue(link_flush_permitted: bool) -> InProcConfig {
-    InProcConfig {
+/// The rig on a kernel-owned transmit queue, with or without `CAP_NET_ADMIN`.
+fn kernel_queue_rig(link_flush_permitted: bool) -> (SimCanDrive, Instant) {
+    let bus = InProcConfig {
         kernel_tx_queue: true,
         link_flush_permitted,
         ..Default::default()
-    }
+    };
+    rig_with(OdriveConfig::default(), bus, Duration::from_secs(2))
 }
 
 #[test]
 fn with_a_kernel_queue_bus_off_flushes_the_link_so_the_stop_is_the_first_frame() {
-    let (mut d, t0) = rig_with(
-        OdriveConfig::default(),
-        kernel_queue(true),
-        Duration::from_secs(2),
-    );
+    let (mut d, t0) = kernel_queue_rig(true);
     let (_, t) = bus_off_with_a_kernel_queue(&mut d, t0);
     let c = d.base.counters();
     assert_eq!((c.link_flushes, c.link_flush_failures), (1, 0));
@@ -527,11 +525,7 @@ fn with_a_kernel_queue_bus_off_flushes_the_link_so_the_stop_is_the_first_frame()
 #[test]
 fn without_the_capability_stale_setpoints_go_out_after_restart_and_the_stop_follows() {
     // What the flush prevents, shown on the same queue: no CAP_NET_ADMIN.
-    let (mut d, t0) = rig_with(
-        OdriveConfig::default(),
-        kernel_queue(false),
-        Duration::from_secs(2),
-    );
+    let (mut d, t0) = kernel_queue_rig(false);
     let (err, mut t) = bus_off_with_a_kernel_queue(&mut d, t0);
     assert_eq!(d.base.counters().link_flush_failures, 1);
     assert_eq!(d.stop(), Err(err), "stop cannot go out while bus-off");
