@@ -62,6 +62,20 @@ fn host_frames_after(d: &SimCanDrive, after: Instant) -> Vec<(u8, Msg, Instant)>
         .collect()
 }
 
+/// 50 ms after `t` the host controller restarts (as `restart-ms`); the base is polled 10 ms
+/// later and the wire runs 1 ms more. Returns the restart time and the poll time.
+fn restart_and_poll(d: &mut SimCanDrive, t: Instant) -> (Instant, Instant) {
+    let t = t + Duration::from_millis(50);
+    d.advance_to(t);
+    d.bus().restart(host(d));
+    let _ = d.bus().take_log();
+    let restarted = d.now();
+    let t = t + Duration::from_millis(10);
+    let _ = d.poll_motion(t);
+    d.advance_to(t + MS);
+    (restarted, t)
+}
+
 fn assert_both_wheels_at_zero(d: &SimCanDrive) {
     assert_eq!(
         (d.pair.left.vel_rev_s(), d.pair.right.vel_rev_s()),
@@ -445,15 +459,9 @@ fn bus_off_is_an_error_and_the_first_frames_after_restart_are_stops() {
     );
     assert_eq!(d.stop(), Err(err), "stop cannot go out while bus-off");
     assert!(!d.status().healthy);
-    // 50 ms later the controller restarts (restart-ms).
-    t = t + Duration::from_millis(50);
-    d.advance_to(t);
-    d.bus().restart(host(&d));
-    let _ = d.bus().take_log();
-    let restarted = d.now();
-    t = t + Duration::from_millis(10);
-    let _ = d.poll_motion(t); // still faulted, but the owed stop goes out first
-    d.advance_to(t + MS);
+    // 50 ms later the controller restarts (restart-ms); still faulted, but the owed stop
+    // goes out first.
+    let (restarted, t) = restart_and_poll(&mut d, t);
     let frames = host_frames_after(&d, restarted);
     assert_stop_first(&frames, d.base.config(), restarted);
     assert!(
@@ -526,17 +534,10 @@ fn with_a_kernel_queue_bus_off_flushes_the_link_so_the_stop_is_the_first_frame()
 fn without_the_capability_stale_setpoints_go_out_after_restart_and_the_stop_follows() {
     // What the flush prevents, shown on the same queue: no CAP_NET_ADMIN.
     let (mut d, t0) = kernel_queue_rig(false);
-    let (err, mut t) = bus_off_with_a_kernel_queue(&mut d, t0);
+    let (err, t) = bus_off_with_a_kernel_queue(&mut d, t0);
     assert_eq!(d.base.counters().link_flush_failures, 1);
     assert_eq!(d.stop(), Err(err), "stop cannot go out while bus-off");
-    t = t + Duration::from_millis(50);
-    d.advance_to(t);
-    d.bus().restart(host(&d));
-    let _ = d.bus().take_log();
-    let restarted = d.now();
-    t = t + Duration::from_millis(10);
-    let _ = d.poll_motion(t);
-    d.advance_to(t + MS);
+    let (restarted, t) = restart_and_poll(&mut d, t);
     let frames = host_frames_after(&d, restarted);
     let first_zero = frames
         .iter()
