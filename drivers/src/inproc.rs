@@ -87,6 +87,20 @@ struct Port {
     fail_next_send: Option<i32>,
 }
 
+impl Port {
+    /// The controller comes back error-active (restart after bus-off, or a link down/up).
+    fn restart(&mut self, now: Instant) {
+        if self.state == BusState::BusOff {
+            self.stats.restart_count += 1;
+            // What waited through the bus-off goes out from now on, not back-dated.
+            for (queued, _) in self.tx.iter_mut() {
+                *queued = (*queued).max(now);
+            }
+        }
+        self.state = BusState::ErrorActive;
+    }
+}
+
 struct InFlight {
     port: usize,
     frame: CanFrame,
@@ -297,15 +311,8 @@ impl InProcBus {
         let mut g = self.lock();
         pump(&mut g, now);
         let p = &mut g.ports[port.0];
-        if p.state == BusState::BusOff {
-            p.stats.restart_count += 1;
-            // What waited through the bus-off goes out from now on, not back-dated.
-            for (queued, _) in p.tx.iter_mut() {
-                *queued = (*queued).max(now);
-            }
-        }
+        p.restart(now);
         p.stats.error_frames += 1;
-        p.state = BusState::ErrorActive;
     }
 
     /// Makes `port`'s next send fail with OS error `code` (e.g. `EIO` from a failing USB
@@ -546,10 +553,7 @@ impl CanBus for InProcPort {
         let n = p.tx.len();
         p.tx.clear();
         p.stats.tx_discarded += n as u64;
-        if p.state == BusState::BusOff {
-            p.stats.restart_count += 1;
-        }
-        p.state = BusState::ErrorActive;
+        p.restart(now);
         p.stats.link_flushes += 1;
         Ok(n)
     }

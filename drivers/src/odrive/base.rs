@@ -848,8 +848,8 @@ impl<B: CanBus> OdriveBase<B> {
         Ok(())
     }
 
-    /// Once per bus-off, if configured: link down and up, so the stop that follows is the
-    /// first frame on the wire. Once is enough: after it only stops are queued.
+    /// On bus-off, once per start and if configured: link down and up, so the stop that
+    /// follows is the first frame on the wire. Once is enough: after it only stops are queued.
     fn flush_link_after_bus_off(&mut self) {
         if !self.cfg.flush_link_on_bus_off || self.link_flush_tried {
             return;
