@@ -16,6 +16,7 @@ use runtime::features::{match_features, DescriptorCode, Features, MatchRule, Mat
 use runtime::msg::Frame;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
+use runtime::verify::{Intrinsics, PlanarEpipolarConfig, PlanarVerifier};
 use sim_backend::{Episode, Pose, Renderer, Scene};
 
 /// What to measure.
@@ -26,6 +27,8 @@ pub struct MatchRangeSpec {
     /// Keypoint budgets K (extracted and matched).
     pub keypoints: Vec<usize>,
     pub rules: Vec<MatchRule>,
+    /// Also every rule followed by planar epipolar verification (`runtime::verify`).
+    pub verify: Option<PlanarEpipolarConfig>,
     /// Correct when the reprojection error is at most this, pixels.
     pub tolerance_px: f64,
     /// The share column counts goals with at least this many correct matches.
@@ -46,6 +49,7 @@ impl Default for MatchRangeSpec {
                     min_similarity: 0.82,
                 },
             ],
+            verify: None,
             tolerance_px: 3.0,
             min_correct: 5,
             width: 160,
@@ -201,6 +205,22 @@ pub fn match_range(
     let goals = render_goals(episodes, spec)?;
     let renderer = Renderer::new(spec.width, spec.height);
     let nd = spec.distances_m.len();
+    // (rule, verified) of every row.
+    let variants: Vec<(MatchRule, bool)> = spec
+        .rules
+        .iter()
+        .flat_map(|&r| {
+            std::iter::once((r, false)).chain(spec.verify.is_some().then_some((r, true)))
+        })
+        .collect();
+    let mut verifier = PlanarVerifier::new(spec.verify.unwrap_or_default(), {
+        let pin = renderer.pinhole();
+        Intrinsics {
+            f: pin.f,
+            cx: pin.cx,
+            cy: pin.cy,
+        }
+    });
     let mut rows = Vec::new();
     for &up in upsamples {
         let path = extractor_file(up)?;
@@ -215,9 +235,9 @@ pub fn match_range(
             // Warm-up: the first run plans and allocates.
             ex.extract(&goals[0].goal, &mut gf)?;
             let mut extract_ms = Vec::new();
-            let mut match_ms: Vec<Vec<f64>> = vec![Vec::new(); spec.rules.len()];
-            // [rule][distance, then start] -> counts
-            let mut acc = vec![vec![Acc::default(); nd + 1]; spec.rules.len()];
+            let mut match_ms: Vec<Vec<f64>> = vec![Vec::new(); variants.len()];
+            // [variant][distance, then start] -> counts
+            let mut acc = vec![vec![Acc::default(); nd + 1]; variants.len()];
             for g in &goals {
                 let t = crate::bench::thread_cpu_ns();
                 ex.extract(&g.goal, &mut gf)?;
@@ -226,9 +246,12 @@ pub fn match_range(
                     let t = crate::bench::thread_cpu_ns();
                     ex.extract(frame, &mut vf)?;
                     extract_ms.push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
-                    for (ri, &rule) in spec.rules.iter().enumerate() {
+                    for (ri, &(rule, verified)) in variants.iter().enumerate() {
                         let t = crate::bench::thread_cpu_ns();
                         match_features(&vf, &gf, &code, rule, k, &mut m);
+                        if verified {
+                            verifier.verify(&vf, &gf, &mut m.pairs);
+                        }
                         match_ms[ri].push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
                         let correct =
                             correct_matches(&m, &vf, *pose, &gf, g, &renderer, spec.tolerance_px);
@@ -242,7 +265,7 @@ pub fn match_range(
                 }
             }
             let extract_p50 = median(extract_ms);
-            for (ri, rule) in spec.rules.iter().enumerate() {
+            for (ri, &(rule, verified)) in variants.iter().enumerate() {
                 let cell = |distance_m: f64, a: &Acc| {
                     let per = |x: usize| {
                         if a.views == 0 {
@@ -268,7 +291,11 @@ pub fn match_range(
                 let row = RangeRow {
                     upsample: up,
                     keypoints: k,
-                    rule: rule.to_string(),
+                    rule: if verified {
+                        format!("{rule} + planar epipolar")
+                    } else {
+                        rule.to_string()
+                    },
                     extract_ms_p50: extract_p50,
                     match_ms_p50: median(std::mem::take(&mut match_ms[ri])),
                     cells,
