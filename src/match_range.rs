@@ -68,6 +68,12 @@ pub struct RangeCell {
     pub mean_correct: f64,
     /// Share of those goals with at least `min_correct` correct matches.
     pub share_min_correct: f64,
+    /// Verified rows: views where verification found a geometry.
+    pub geometry_views: usize,
+    /// Verified rows: median error of that geometry's goal heading and goal bearing
+    /// (`runtime::verify::PlanarMotion`) against the true relative pose, degrees.
+    pub yaw_error_deg_p50: f64,
+    pub bearing_error_deg_p50: f64,
 }
 
 /// One (detection scale, K, rule).
@@ -85,7 +91,13 @@ pub struct RangeRow {
     /// The same at each episode's start pose (1.5-5 m from the goal, heading 30-90 degrees
     /// away): the floor the policy's count starts from.
     pub start: RangeCell,
+    /// At each start position, the best of [`SCAN_HEADINGS`] headings (most correct
+    /// matches): what a robot that turns in place before it drives could see.
+    pub start_scan: RangeCell,
 }
+
+/// Headings of the start scan, evenly spaced (10 degrees, the turn action).
+pub const SCAN_HEADINGS: usize = 36;
 
 /// A goal and its views, rendered once and shared by every row.
 struct GoalViews {
@@ -95,6 +107,8 @@ struct GoalViews {
     /// (distance index, pose, frame) of the free backed-off poses; distance index
     /// `distances_m.len()` is the episode's start pose.
     views: Vec<(usize, Pose, Frame)>,
+    /// The start position at [`SCAN_HEADINGS`] headings.
+    scan: Vec<(Pose, Frame)>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -103,6 +117,28 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
+}
+
+/// Wraps an angle to (-pi, pi].
+fn wrap(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    let r = a.rem_euclid(t);
+    if r > std::f64::consts::PI {
+        r - t
+    } else {
+        r
+    }
+}
+
+/// The goal's heading relative to the view's and its bearing from the view, radians,
+/// counter-clockwise (left) positive: what `PlanarMotion::yaw_left` and `bearing_left`
+/// estimate.
+fn relative_pose(view: Pose, goal: Pose) -> (f64, f64) {
+    let (sin, cos) = view.yaw.sin_cos();
+    let (dx, dy) = (goal.x - view.x, goal.y - view.y);
+    let ahead = dx * cos + dy * sin;
+    let left = -dx * sin + dy * cos;
+    (wrap(goal.yaw - view.yaw), left.atan2(ahead))
 }
 
 /// The pose `d` metres behind `goal` along its heading, facing the same way.
@@ -151,11 +187,21 @@ fn render_goals(episodes: &[Episode], spec: &MatchRangeSpec) -> Result<Vec<GoalV
         let mut f = Frame::new(w, h);
         renderer.render(scene, ep.start, &mut f);
         views.push((spec.distances_m.len(), ep.start, f));
+        let scan = (0..SCAN_HEADINGS)
+            .map(|i| {
+                let yaw = ep.start.yaw + std::f64::consts::TAU * i as f64 / SCAN_HEADINGS as f64;
+                let pose = Pose::new(ep.start.x, ep.start.y, yaw);
+                let mut f = Frame::new(w, h);
+                renderer.render(scene, pose, &mut f);
+                (pose, f)
+            })
+            .collect();
         out.push(GoalViews {
             goal,
             goal_pose: ep.goal,
             goal_depth,
             views,
+            scan,
         });
     }
     Ok(out)
@@ -236,32 +282,56 @@ pub fn match_range(
             ex.extract(&goals[0].goal, &mut gf)?;
             let mut extract_ms = Vec::new();
             let mut match_ms: Vec<Vec<f64>> = vec![Vec::new(); variants.len()];
-            // [variant][distance, then start] -> counts
-            let mut acc = vec![vec![Acc::default(); nd + 1]; variants.len()];
+            // [variant][distance, then start, then start scan] -> counts
+            let mut acc = vec![vec![Acc::default(); nd + 2]; variants.len()];
             for g in &goals {
                 let t = crate::bench::thread_cpu_ns();
                 ex.extract(&g.goal, &mut gf)?;
                 extract_ms.push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
-                for (di, pose, frame) in &g.views {
+                // (correct, raw) of the best scan heading, per variant.
+                let mut best = vec![(0usize, 0usize); variants.len()];
+                let scan = g.scan.iter().map(|(p, f)| (nd + 1, p, f));
+                for (di, pose, frame) in g.views.iter().map(|(d, p, f)| (*d, p, f)).chain(scan) {
                     let t = crate::bench::thread_cpu_ns();
                     ex.extract(frame, &mut vf)?;
                     extract_ms.push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
                     for (ri, &(rule, verified)) in variants.iter().enumerate() {
                         let t = crate::bench::thread_cpu_ns();
                         match_features(&vf, &gf, &code, rule, k, &mut m);
-                        if verified {
-                            verifier.verify(&vf, &gf, &mut m.pairs);
-                        }
+                        let motion = if verified {
+                            verifier.verify(&vf, &gf, &mut m.pairs)
+                        } else {
+                            None
+                        };
                         match_ms[ri].push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
                         let correct =
                             correct_matches(&m, &vf, *pose, &gf, g, &renderer, spec.tolerance_px);
                         let ok = correct.iter().filter(|&&c| c).count();
-                        let a = &mut acc[ri][*di];
+                        if let (Some(mo), true) = (motion, di <= nd) {
+                            let (yaw, bearing) = relative_pose(*pose, g.goal_pose);
+                            let a = &mut acc[ri][di];
+                            a.yaw_err.push(wrap(mo.yaw_left() - yaw).abs().to_degrees());
+                            a.bearing_err
+                                .push(wrap(mo.bearing_left() - bearing).abs().to_degrees());
+                        }
+                        if di == nd + 1 {
+                            if ok > best[ri].0 {
+                                best[ri] = (ok, m.n_match());
+                            }
+                            continue;
+                        }
+                        let a = &mut acc[ri][di];
                         a.views += 1;
                         a.raw += m.n_match();
                         a.correct += ok;
                         a.enough += (ok >= spec.min_correct) as usize;
                     }
+                }
+                for (a, &(ok, raw)) in acc.iter_mut().map(|a| &mut a[nd + 1]).zip(&best) {
+                    a.views += 1;
+                    a.raw += raw;
+                    a.correct += ok;
+                    a.enough += (ok >= spec.min_correct) as usize;
                 }
             }
             let extract_p50 = median(extract_ms);
@@ -280,6 +350,9 @@ pub fn match_range(
                         mean_raw: per(a.raw),
                         mean_correct: per(a.correct),
                         share_min_correct: per(a.enough),
+                        geometry_views: a.yaw_err.len(),
+                        yaw_error_deg_p50: median(a.yaw_err.clone()),
+                        bearing_error_deg_p50: median(a.bearing_err.clone()),
                     }
                 };
                 let cells = spec
@@ -300,6 +373,7 @@ pub fn match_range(
                     match_ms_p50: median(std::mem::take(&mut match_ms[ri])),
                     cells,
                     start: cell(f64::NAN, &acc[ri][nd]),
+                    start_scan: cell(f64::NAN, &acc[ri][nd + 1]),
                 };
                 progress(&row);
                 rows.push(row);
@@ -310,8 +384,11 @@ pub fn match_range(
 }
 
 /// Counts of one (rule, distance) over its views.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 struct Acc {
+    /// |heading error|, |bearing error| of the verified geometry, degrees.
+    yaw_err: Vec<f64>,
+    bearing_err: Vec<f64>,
     views: usize,
     raw: usize,
     correct: usize,
@@ -341,8 +418,8 @@ pub fn markdown(rows: &[RangeRow], spec: &MatchRangeSpec) -> String {
         for d in &spec.distances_m {
             s.push_str(&format!(" {d} m |"));
         }
-        s.push_str(" start |\n|---|---|---|---|---|");
-        for _ in 0..=spec.distances_m.len() {
+        s.push_str(" start | start, best heading |\n|---|---|---|---|---|");
+        for _ in 0..spec.distances_m.len() + 2 {
             s.push_str("---|");
         }
         s.push('\n');
@@ -354,7 +431,7 @@ pub fn markdown(rows: &[RangeRow], spec: &MatchRangeSpec) -> String {
             "| {}x | {} | {} | {:.2} | {:.3} |",
             r.upsample, r.keypoints, r.rule, r.extract_ms_p50, r.match_ms_p50
         ));
-        for c in r.cells.iter().chain([&r.start]) {
+        for c in r.cells.iter().chain([&r.start, &r.start_scan]) {
             s.push_str(&format!(
                 " {:.1} / {:.1} / {:.0} % |",
                 c.mean_raw,
@@ -367,18 +444,54 @@ pub fn markdown(rows: &[RangeRow], spec: &MatchRangeSpec) -> String {
     let views = |r: &RangeRow| {
         r.cells
             .iter()
-            .chain([&r.start])
+            .chain([&r.start, &r.start_scan])
             .map(|c| c.views.to_string())
             .collect::<Vec<_>>()
             .join(" / ")
     };
     s.push_str(&format!(
         "\nEach cell: mean raw matches / mean correct matches (reprojection <= {} px) / \
-         share of views with >= {} correct; \"start\" is each episode's start pose. Views: {}.\n",
+         share of views with >= {} correct; \"start\" is each episode's start pose; \"start, best \
+         heading\" the best of {} headings 10 degrees apart at each start position (most correct \
+         matches). Views: {}.\n",
         spec.tolerance_px,
         spec.min_correct,
+        SCAN_HEADINGS,
         rows.first().map(views).unwrap_or_default()
     ));
+    let verified: Vec<&RangeRow> = rows
+        .iter()
+        .filter(|r| r.start.geometry_views > 0 || r.cells.iter().any(|c| c.geometry_views > 0))
+        .collect();
+    if !verified.is_empty() {
+        s.push_str("\nThe verified geometry (`runtime::verify::PlanarMotion`) against the true relative pose:\n\n");
+        s.push_str("| scale | K | rule |");
+        for d in &spec.distances_m {
+            s.push_str(&format!(" {d} m |"));
+        }
+        s.push_str(" start |\n|---|---|---|");
+        for _ in 0..=spec.distances_m.len() {
+            s.push_str("---|");
+        }
+        s.push('\n');
+        for r in verified {
+            s.push_str(&format!(
+                "| {}x | {} | {} |",
+                r.upsample, r.keypoints, r.rule
+            ));
+            for c in r.cells.iter().chain([&r.start]) {
+                s.push_str(&format!(
+                    " {} / {:.1} / {:.1} |",
+                    c.geometry_views, c.yaw_error_deg_p50, c.bearing_error_deg_p50
+                ));
+            }
+            s.push('\n');
+        }
+        s.push_str(
+            "\nEach cell: views with a geometry / median |goal heading error| / median |goal \
+             bearing error|, degrees.\n",
+        );
+    }
     s
 }
 

@@ -120,6 +120,8 @@ pub struct PlanarVerifier {
     /// The epipolar terms of each match: the rays a (observation) and b (goal).
     rays: [([f64; 3], [f64; 3]); MAX_KEYPOINTS],
     side: [Side; MAX_KEYPOINTS],
+    /// Whether `+t` (not `-t`) won the last [`Self::count`].
+    forward: bool,
     inliers: [bool; MAX_KEYPOINTS],
     best: [bool; MAX_KEYPOINTS],
 }
@@ -170,6 +172,21 @@ impl PlanarMotion {
             tx,
             tz,
         })
+    }
+
+    /// The goal camera's heading relative to the observation's, radians, positive when the
+    /// goal looks further left (counter-clockwise seen from above).
+    pub fn yaw_left(&self) -> f64 {
+        self.sin_yaw.atan2(self.cos_yaw)
+    }
+
+    /// Direction of the goal camera's position from the observation camera, radians from
+    /// its optical axis, positive to the left: `-R^T t` in the observation's frame.
+    pub fn bearing_left(&self) -> f64 {
+        let (c, s) = (self.cos_yaw, self.sin_yaw);
+        let x = -(c * self.tx - s * self.tz);
+        let z = -(s * self.tx + c * self.tz);
+        (-x).atan2(z)
     }
 
     /// Depths of the point seen along `a` (observation) and `b` (goal) for `+t`: from
@@ -251,6 +268,7 @@ impl PlanarVerifier {
             coeffs: [[0.0; 4]; MAX_KEYPOINTS],
             rays: [([0.0; 3], [0.0; 3]); MAX_KEYPOINTS],
             side: [Side::Neither; MAX_KEYPOINTS],
+            forward: true,
             inliers: [false; MAX_KEYPOINTS],
             best: [false; MAX_KEYPOINTS],
         })
@@ -293,7 +311,8 @@ impl PlanarVerifier {
             fwd += matches!(side, Side::Front | Side::Both) as usize;
             back += matches!(side, Side::Behind | Side::Both) as usize;
         }
-        let keep = if fwd >= back {
+        self.forward = fwd >= back;
+        let keep = if self.forward {
             Side::Front
         } else {
             Side::Behind
@@ -323,13 +342,14 @@ impl PlanarVerifier {
 
     /// Keeps in `pairs` only the matches that agree with the best planar epipolar geometry
     /// between `obs` and `goal`, in their order; drops them all without a consensus of
-    /// `min_inliers`. Returns the geometry when there is one.
+    /// `min_inliers`. Returns the relative motion when there is one, its translation
+    /// pointing the way that puts the kept points in front of both cameras.
     pub fn verify(
         &mut self,
         obs: &Features,
         goal: &Features,
         pairs: &mut HVec<MatchPair, MAX_KEYPOINTS>,
-    ) -> Option<PlanarEssential> {
+    ) -> Option<PlanarMotion> {
         let n = pairs.len();
         let need = self.cfg.min_inliers.max(3);
         if n < need {
@@ -362,7 +382,7 @@ impl PlanarVerifier {
             let c = self.count(n, &e);
             if c > best_count {
                 best_count = c;
-                best_e = Some(e);
+                best_e = Some((e, self.forward));
                 self.best[..n].copy_from_slice(&self.inliers[..n]);
             }
         }
@@ -371,7 +391,7 @@ impl PlanarVerifier {
                 let c = self.count(n, &e);
                 if c >= best_count {
                     best_count = c;
-                    best_e = Some(e);
+                    best_e = Some((e, self.forward));
                     self.best[..n].copy_from_slice(&self.inliers[..n]);
                 }
             }
@@ -388,7 +408,17 @@ impl PlanarVerifier {
             }
         }
         pairs.truncate(w);
-        best_e
+        let (e, forward) = best_e?;
+        let m = PlanarMotion::from_essential(&e)?;
+        Some(if forward {
+            m
+        } else {
+            PlanarMotion {
+                tx: -m.tx,
+                tz: -m.tz,
+                ..m
+            }
+        })
     }
 }
 
@@ -471,16 +501,18 @@ mod tests {
                 PlanarEpipolarConfig::default(),
                 Intrinsics::from_hfov(160, 120, 90.0),
             );
-            let e = v.verify(&o, &g, &mut pairs).expect("a consensus");
-            let m = PlanarMotion::from_essential(&e).unwrap();
-            let got = m.sin_yaw.atan2(m.cos_yaw);
+            let m = v.verify(&o, &g, &mut pairs).expect("a consensus");
+            let got = m.yaw_left();
             // Up to 3 random pairs near the line pull the least-squares refit a little.
             assert!((got - yaw).abs() < 0.04, "yaw {yaw}: recovered {got}");
-            // The translation direction, up to sign.
-            let cross = m.tx * t[1] - m.tz * t[0];
+            // The goal camera sits at -R^T t in the observation's frame (x right, z ahead).
+            let (s, c) = yaw.sin_cos();
+            let goal = [-(c * t[0] - s * t[1]), -(s * t[0] + c * t[1])];
+            let want = (-goal[0]).atan2(goal[1]);
+            let bearing = m.bearing_left();
             assert!(
-                cross.abs() < 0.05 * m.tx.hypot(m.tz) * t[0].hypot(t[1]),
-                "t {t:?}: {m:?}"
+                (bearing - want).abs() < 0.05,
+                "t {t:?}: bearing {bearing}, want {want}"
             );
             let true_kept = pairs.iter().filter(|p| (p.obs as usize) < n_true).count();
             let false_kept = pairs.len() - true_kept;
