@@ -16,7 +16,6 @@ use runtime::features::{match_features, DescriptorCode, Features, MatchRule, Mat
 use runtime::msg::Frame;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
-use runtime::verify::{Intrinsics, PlanarEpipolarConfig, PlanarVerifier};
 use sim_backend::{Episode, Pose, Renderer, Scene};
 
 /// What to measure.
@@ -27,8 +26,6 @@ pub struct MatchRangeSpec {
     /// Keypoint budgets K (extracted and matched).
     pub keypoints: Vec<usize>,
     pub rules: Vec<MatchRule>,
-    /// Also every rule followed by planar epipolar verification (`runtime::verify`).
-    pub verify: Option<PlanarEpipolarConfig>,
     /// Correct when the reprojection error is at most this, pixels.
     pub tolerance_px: f64,
     /// The share column counts goals with at least this many correct matches.
@@ -49,7 +46,6 @@ impl Default for MatchRangeSpec {
                     min_similarity: 0.82,
                 },
             ],
-            verify: None,
             tolerance_px: 3.0,
             min_correct: 5,
             width: 160,
@@ -68,12 +64,6 @@ pub struct RangeCell {
     pub mean_correct: f64,
     /// Share of those goals with at least `min_correct` correct matches.
     pub share_min_correct: f64,
-    /// Verified rows: views where verification found a geometry.
-    pub geometry_views: usize,
-    /// Verified rows: median error of that geometry's goal heading and goal bearing
-    /// (`runtime::verify::PlanarMotion`) against the true relative pose, degrees.
-    pub yaw_error_deg_p50: f64,
-    pub bearing_error_deg_p50: f64,
 }
 
 /// One (detection scale, K, rule).
@@ -117,28 +107,6 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
-}
-
-/// Wraps an angle to (-pi, pi].
-fn wrap(a: f64) -> f64 {
-    let t = std::f64::consts::TAU;
-    let r = a.rem_euclid(t);
-    if r > std::f64::consts::PI {
-        r - t
-    } else {
-        r
-    }
-}
-
-/// The goal's heading relative to the view's and its bearing from the view, radians,
-/// counter-clockwise (left) positive: what `PlanarMotion::yaw_left` and `bearing_left`
-/// estimate.
-fn relative_pose(view: Pose, goal: Pose) -> (f64, f64) {
-    let (sin, cos) = view.yaw.sin_cos();
-    let (dx, dy) = (goal.x - view.x, goal.y - view.y);
-    let ahead = dx * cos + dy * sin;
-    let left = -dx * sin + dy * cos;
-    (wrap(goal.yaw - view.yaw), left.atan2(ahead))
 }
 
 /// The pose `d` metres behind `goal` along its heading, facing the same way.
@@ -251,22 +219,6 @@ pub fn match_range(
     let goals = render_goals(episodes, spec)?;
     let renderer = Renderer::new(spec.width, spec.height);
     let nd = spec.distances_m.len();
-    // (rule, verified) of every row.
-    let variants: Vec<(MatchRule, bool)> = spec
-        .rules
-        .iter()
-        .flat_map(|&r| {
-            std::iter::once((r, false)).chain(spec.verify.is_some().then_some((r, true)))
-        })
-        .collect();
-    let mut verifier = PlanarVerifier::new(spec.verify.unwrap_or_default(), {
-        let pin = renderer.pinhole();
-        Intrinsics {
-            f: pin.f,
-            cx: pin.cx,
-            cy: pin.cy,
-        }
-    });
     let mut rows = Vec::new();
     for &up in upsamples {
         let path = extractor_file(up)?;
@@ -281,39 +233,27 @@ pub fn match_range(
             // Warm-up: the first run plans and allocates.
             ex.extract(&goals[0].goal, &mut gf)?;
             let mut extract_ms = Vec::new();
-            let mut match_ms: Vec<Vec<f64>> = vec![Vec::new(); variants.len()];
-            // [variant][distance, then start, then start scan] -> counts
-            let mut acc = vec![vec![Acc::default(); nd + 2]; variants.len()];
+            let mut match_ms: Vec<Vec<f64>> = vec![Vec::new(); spec.rules.len()];
+            // [rule][distance, then start, then start scan] -> counts
+            let mut acc = vec![vec![Acc::default(); nd + 2]; spec.rules.len()];
             for g in &goals {
                 let t = crate::bench::thread_cpu_ns();
                 ex.extract(&g.goal, &mut gf)?;
                 extract_ms.push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
-                // (correct, raw) of the best scan heading, per variant.
-                let mut best = vec![(0usize, 0usize); variants.len()];
+                // (correct, raw) of the best scan heading, per rule.
+                let mut best = vec![(0usize, 0usize); spec.rules.len()];
                 let scan = g.scan.iter().map(|(p, f)| (nd + 1, p, f));
                 for (di, pose, frame) in g.views.iter().map(|(d, p, f)| (*d, p, f)).chain(scan) {
                     let t = crate::bench::thread_cpu_ns();
                     ex.extract(frame, &mut vf)?;
                     extract_ms.push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
-                    for (ri, &(rule, verified)) in variants.iter().enumerate() {
+                    for (ri, &rule) in spec.rules.iter().enumerate() {
                         let t = crate::bench::thread_cpu_ns();
                         match_features(&vf, &gf, &code, rule, k, &mut m);
-                        let motion = if verified {
-                            verifier.verify(&vf, &gf, &mut m.pairs)
-                        } else {
-                            None
-                        };
                         match_ms[ri].push((crate::bench::thread_cpu_ns() - t) as f64 * 1e-6);
                         let correct =
                             correct_matches(&m, &vf, *pose, &gf, g, &renderer, spec.tolerance_px);
                         let ok = correct.iter().filter(|&&c| c).count();
-                        if let (Some(mo), true) = (motion, di <= nd) {
-                            let (yaw, bearing) = relative_pose(*pose, g.goal_pose);
-                            let a = &mut acc[ri][di];
-                            a.yaw_err.push(wrap(mo.yaw_left() - yaw).abs().to_degrees());
-                            a.bearing_err
-                                .push(wrap(mo.bearing_left() - bearing).abs().to_degrees());
-                        }
                         if di == nd + 1 {
                             if ok > best[ri].0 {
                                 best[ri] = (ok, m.n_match());
@@ -335,7 +275,7 @@ pub fn match_range(
                 }
             }
             let extract_p50 = median(extract_ms);
-            for (ri, &(rule, verified)) in variants.iter().enumerate() {
+            for (ri, rule) in spec.rules.iter().enumerate() {
                 let cell = |distance_m: f64, a: &Acc| {
                     let per = |x: usize| {
                         if a.views == 0 {
@@ -350,9 +290,6 @@ pub fn match_range(
                         mean_raw: per(a.raw),
                         mean_correct: per(a.correct),
                         share_min_correct: per(a.enough),
-                        geometry_views: a.yaw_err.len(),
-                        yaw_error_deg_p50: median(a.yaw_err.clone()),
-                        bearing_error_deg_p50: median(a.bearing_err.clone()),
                     }
                 };
                 let cells = spec
@@ -364,11 +301,7 @@ pub fn match_range(
                 let row = RangeRow {
                     upsample: up,
                     keypoints: k,
-                    rule: if verified {
-                        format!("{rule} + planar epipolar")
-                    } else {
-                        rule.to_string()
-                    },
+                    rule: rule.to_string(),
                     extract_ms_p50: extract_p50,
                     match_ms_p50: median(std::mem::take(&mut match_ms[ri])),
                     cells,
@@ -384,11 +317,8 @@ pub fn match_range(
 }
 
 /// Counts of one (rule, distance) over its views.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default)]
 struct Acc {
-    /// |heading error|, |bearing error| of the verified geometry, degrees.
-    yaw_err: Vec<f64>,
-    bearing_err: Vec<f64>,
     views: usize,
     raw: usize,
     correct: usize,
@@ -459,39 +389,6 @@ pub fn markdown(rows: &[RangeRow], spec: &MatchRangeSpec) -> String {
         SCAN_HEADINGS,
         rows.first().map(views).unwrap_or_default()
     ));
-    let verified: Vec<&RangeRow> = rows
-        .iter()
-        .filter(|r| r.start.geometry_views > 0 || r.cells.iter().any(|c| c.geometry_views > 0))
-        .collect();
-    if !verified.is_empty() {
-        s.push_str("\nThe verified geometry (`runtime::verify::PlanarMotion`) against the true relative pose:\n\n");
-        s.push_str("| scale | K | rule |");
-        for d in &spec.distances_m {
-            s.push_str(&format!(" {d} m |"));
-        }
-        s.push_str(" start |\n|---|---|---|");
-        for _ in 0..=spec.distances_m.len() {
-            s.push_str("---|");
-        }
-        s.push('\n');
-        for r in verified {
-            s.push_str(&format!(
-                "| {}x | {} | {} |",
-                r.upsample, r.keypoints, r.rule
-            ));
-            for c in r.cells.iter().chain([&r.start]) {
-                s.push_str(&format!(
-                    " {} / {:.1} / {:.1} |",
-                    c.geometry_views, c.yaw_error_deg_p50, c.bearing_error_deg_p50
-                ));
-            }
-            s.push('\n');
-        }
-        s.push_str(
-            "\nEach cell: views with a geometry / median |goal heading error| / median |goal \
-             bearing error|, degrees.\n",
-        );
-    }
     s
 }
 

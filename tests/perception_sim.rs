@@ -709,13 +709,12 @@ fn match_range_counts_fall_from_the_goal_to_the_start() {
         distances_m: vec![0.5, 1.0],
         keypoints: vec![runtime::features::DEFAULT_KEYPOINTS],
         rules: vec![runtime::features::MatchRule::default()],
-        verify: Some(runtime::verify::PlanarEpipolarConfig::default()),
         ..Default::default()
     };
     let rows =
         kprl::match_range::match_range(&eps, &spec, &[1], &|_| Ok(files.f32.clone()), &mut |_| {})
             .unwrap();
-    assert_eq!(rows.len(), 2, "the rule, then the rule with verification");
+    assert_eq!(rows.len(), 1);
     let r = &rows[0];
     eprintln!("{}", kprl::match_range::markdown(&rows, &spec));
     let (near, far, start) = (&r.cells[0], &r.cells[1], &r.start);
@@ -754,27 +753,6 @@ fn match_range_counts_fall_from_the_goal_to_the_start() {
         100.0 * scan.share_min_correct,
         start.mean_correct,
         100.0 * start.share_min_correct
-    );
-    // Verification keeps a subset, and a purer one: wrong matches go first.
-    let v = &rows[1];
-    assert!(v.rule.ends_with("planar epipolar"), "{}", v.rule);
-    for (c, cv) in r.cells.iter().zip(&v.cells).chain([(&r.start, &v.start)]) {
-        assert!(
-            cv.mean_raw <= c.mean_raw && cv.mean_correct <= c.mean_correct,
-            "{} m: verified {:.1} / {:.1} is not a subset of {:.1} / {:.1}",
-            c.distance_m,
-            cv.mean_raw,
-            cv.mean_correct,
-            c.mean_raw,
-            c.mean_correct
-        );
-    }
-    let precision = |c: &kprl::match_range::RangeCell| c.mean_correct / c.mean_raw;
-    assert!(
-        precision(&v.cells[1]) > 1.2 * precision(&r.cells[1]),
-        "1 m: verified precision {:.2} vs {:.2} unverified",
-        precision(&v.cells[1]),
-        precision(&r.cells[1])
     );
 }
 

@@ -590,12 +590,6 @@ pub fn match_features(
     out: &mut MatchSet,
 ) {
     mutual_nn_matches(obs, goal, rule, max_matches, out);
-    fill_match_rows(obs, goal, code, out);
-}
-
-/// Fills `out.rows` and `out.mask` from `out.pairs` (as [`match_features`] does), e.g.
-/// after [`crate::verify::PlanarVerifier::verify`] removed some pairs.
-pub fn fill_match_rows(obs: &Features, goal: &Features, code: &DescriptorCode, out: &mut MatchSet) {
     out.rows = [[0.0; MATCH_FEATURE_DIM]; MAX_KEYPOINTS];
     out.mask = [0.0; MAX_KEYPOINTS];
     let (w, h) = (obs.width.max(1) as f32, obs.height.max(1) as f32);

@@ -12,7 +12,6 @@
 //! - [`control`]: the fixed-latency control loop.
 //! - [`config`]: the robot TOML configuration, validated.
 //! - [`stats`]: per-stage latency histograms and the run summary.
-//! - [`verify`]: geometric verification of matches for a camera moving in a plane.
 //! - [`alloc_scope`]: marks tract's inference for allocation counters.
 //!
 //! This crate never names a driver or the simulator; binaries wire a backend into the loop.
@@ -35,7 +34,6 @@ pub mod scan_memory;
 pub mod simd;
 pub mod stats;
 pub mod template;
-pub mod verify;
 
 pub use hal::{Camera, Clock, DriveBase, HalError};
 pub use msg::{Action, Frame, Instant};

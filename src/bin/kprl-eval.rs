@@ -138,10 +138,6 @@ struct MatchRangeArgs {
     /// Distances behind the goal, metres (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "0.5,1,1.5,2,3")]
     distances: Vec<f64>,
-    /// Also every rule followed by planar epipolar verification, with this inlier
-    /// threshold (pixels) and minimum consensus: `PX:MIN` (e.g. `2:6`).
-    #[arg(long)]
-    verify: Option<String>,
     /// Write the rows as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -196,7 +192,6 @@ fn match_range(a: MatchRangeArgs) -> Result<()> {
         distances_m: a.distances.clone(),
         keypoints: a.keypoints.clone(),
         rules,
-        verify: a.verify.as_deref().map(str::parse).transpose()?,
         ..MatchRangeSpec::default()
     };
     let (w, h) = (spec.width, spec.height);

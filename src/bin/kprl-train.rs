@@ -318,11 +318,6 @@ struct ExtractorArgs {
     /// 0.82 for cosine, 0.8 for ratio).
     #[arg(long)]
     match_threshold: Option<f32>,
-    /// Planar epipolar verification after matching, `PX:MIN` (inlier threshold in pixels,
-    /// minimum consensus; e.g. `2:6`): n_match, the reward and the match rows count only
-    /// the matches it keeps.
-    #[arg(long)]
-    verify: Option<String>,
     /// Append the frame's 512-bin colour histogram to the global descriptor, as the
     /// runtime's `models.colour_histogram` (a distance signal beyond ~2 m in our scenes).
     #[arg(long)]
@@ -479,7 +474,6 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> Result<TrainConfig> {
             },
             max_steps: a.max_steps,
             match_rule: a.ex.match_rule()?,
-            verify: a.ex.verify()?,
             keypoints: a.ex.keypoints as usize,
             privileged_goal: a.privileged_goal,
             template_input: a.template_input,
@@ -573,11 +567,6 @@ impl ExtractorArgs {
             bail!("--match-threshold {t} is out of range: allowed (0, 1]");
         }
         Ok(MatchRule::from_parts(kind, t).expect("known rule"))
-    }
-
-    /// `--verify`, checked.
-    fn verify(&self) -> Result<Option<runtime::verify::PlanarEpipolarConfig>> {
-        Ok(self.verify.as_deref().map(str::parse).transpose()?)
     }
 
     fn environments(&self) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
@@ -808,7 +797,6 @@ fn probe(p: ProbeArgs) -> Result<()> {
     cfg.keypoints = p.ex.keypoints as usize;
     cfg.env.keypoints = cfg.keypoints;
     cfg.env.match_rule = p.ex.match_rule()?;
-    cfg.env.verify = p.ex.verify()?;
     cfg.colour_histogram = p.ex.colour_histogram;
     cfg.env.privileged_goal = p.privileged_goal;
     cfg.env.teacher = p.teacher.teacher();

@@ -8,8 +8,8 @@
 use std::sync::Arc;
 
 use runtime::features::{
-    fill_match_rows, fusion_weight, match_features, self_supervised_reward, DescriptorCode,
-    Features, MatchRule, MatchSet, RewardConfig, MATCH_FEATURE_DIM, MAX_KEYPOINTS,
+    fusion_weight, match_features, self_supervised_reward, DescriptorCode, Features, MatchRule,
+    MatchSet, RewardConfig, MATCH_FEATURE_DIM, MAX_KEYPOINTS,
 };
 use runtime::hal::Camera;
 use runtime::msg::{Action, Frame};
@@ -18,7 +18,6 @@ use runtime::placeholder::{ScanMemoryPolicy, ScanServoPolicy, ScanSignal};
 use runtime::policy::{Policy, PolicyInput, PolicyOutput};
 use runtime::scan_memory::ScanMemory;
 use runtime::template::{GoalTemplate, TemplateMatch};
-use runtime::verify::{Intrinsics, PlanarEpipolarConfig, PlanarVerifier};
 
 use crate::episode::sample_episode_within;
 use crate::rng::{mix_seed, Rng};
@@ -77,10 +76,6 @@ pub struct EnvConfig {
     /// older run configs: 48).
     #[serde(default = "paper_keypoints")]
     pub keypoints: usize,
-    /// Planar epipolar verification after matching (`runtime::verify`): n_match, the
-    /// reward and the match rows count only the matches it keeps. Absent: none.
-    #[serde(default)]
-    pub verify: Option<PlanarEpipolarConfig>,
     /// Learner sanity check, not deployable: the first match row is replaced by the true
     /// goal pose relative to the robot (see [`privileged_goal_row`]) and the other rows are
     /// masked out. Shows whether the trainer learns to navigate when the input carries
@@ -198,8 +193,6 @@ pub struct Worker<E: Extractor> {
     obs_feats: Box<Features>,
     matches: MatchSet,
     code: DescriptorCode,
-    /// `cfg.verify`'s state, for the renderer's camera.
-    verifier: Option<Box<PlanarVerifier>>,
     /// Free distance ahead of each view, for `cfg.scan_gate`.
     open_space: runtime::open_space::OpenSpace,
 }
@@ -232,12 +225,6 @@ impl<E: Extractor> Worker<E> {
             obs_feats: Features::boxed(w, h, d),
             matches: MatchSet::default(),
             code: DescriptorCode::default_for(d),
-            verifier: cfg.verify.map(|v| {
-                PlanarVerifier::new(
-                    v,
-                    Intrinsics::from_hfov(w, h, crate::render::HFOV_DEG as f64),
-                )
-            }),
             sim_cfg,
             extractor,
             open_space: runtime::open_space::OpenSpace::embedded(),
@@ -309,10 +296,6 @@ impl<E: Extractor> Worker<E> {
             self.cfg.keypoints,
             &mut self.matches,
         );
-        if let Some(v) = self.verifier.as_mut() {
-            v.verify(&self.obs_feats, &slot.goal, &mut self.matches.pairs);
-            fill_match_rows(&self.obs_feats, &slot.goal, &self.code, &mut self.matches);
-        }
         let n = self.matches.n_match();
         let (go, gg) = (&self.obs_feats.global[..], &slot.goal.global[..]);
         out.rows = self.matches.rows;
@@ -507,7 +490,6 @@ mod tests {
             },
             max_steps,
             match_rule: MatchRule::default(),
-            verify: None,
             keypoints: runtime::features::DEFAULT_KEYPOINTS,
             privileged_goal: false,
             template_input: true,
