@@ -155,11 +155,17 @@ pub fn build_extractor(cfg: &Config) -> Result<Box<dyn Extractor>> {
 /// descriptors.
 pub fn build_policy(cfg: &Config, global_dim: usize) -> Result<Box<dyn Policy>> {
     let Some(path) = policy_file(&cfg.models.policy)? else {
+        let gate = cfg.servo_min_matches();
         return Ok(match cfg.models.policy.as_str() {
-            "builtin:scan-servo" => Box::new(ScanServoPolicy::default()),
-            "builtin:scan-template" => Box::new(ScanServoPolicy::new(ScanSignal::Template)),
-            "builtin:scan-memory" => Box::new(ScanMemoryPolicy::default()),
-            _ => Box::new(ServoPolicy::default()),
+            "builtin:scan-servo" => {
+                Box::new(ScanServoPolicy::with_min_matches(ScanSignal::Global, gate))
+            }
+            "builtin:scan-template" => Box::new(ScanServoPolicy::with_min_matches(
+                ScanSignal::Template,
+                gate,
+            )),
+            "builtin:scan-memory" => Box::new(ScanMemoryPolicy::with_min_matches(gate)),
+            _ => Box::new(ServoPolicy::with_min_matches(gate)),
         });
     };
     if !path.exists() {

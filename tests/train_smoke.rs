@@ -40,6 +40,7 @@ fn config(frames: u64, bc_frames: u64) -> TrainConfig {
             template_input: false,
             memory_input: false,
             teacher: Teacher::Oracle,
+            teacher_min_matches: runtime::placeholder::RATIO_SERVO_MIN_MATCHES,
             scan_gate: Default::default(),
             start_range_m: [1.5, 5.0],
         },

@@ -206,6 +206,11 @@ pub struct ControlConfig {
     pub match_min_cosine: Option<f64>,
     /// `match_rule = "ratio"`: Lowe ratio. Unset: the policy's, else 0.8.
     pub match_ratio: Option<f64>,
+    /// The hand-written policies (`builtin:servo`, `builtin:scan-*`) servo on the matches
+    /// when at least this many keypoints match, and search otherwise. Unset: 130 with the
+    /// cosine matcher (chosen on the val episodes at K = 256, `docs/matching.md`), 3 with
+    /// the ratio test, which keeps few wrong matches.
+    pub servo_min_matches: Option<i64>,
     /// Self-decided arrival rule (no oracle on a robot).
     pub arrival: ArrivalRule,
     /// `arrival = "match-count"`: stop when this many keypoints match.
@@ -308,6 +313,7 @@ impl Default for ControlConfig {
             match_rule: None,
             match_min_cosine: None,
             match_ratio: None,
+            servo_min_matches: None,
             arrival: ArrivalRule::Logistic,
             arrival_min_matches: 15,
             arrival_logistic: crate::control::LogisticArrival::DEFAULT,
@@ -547,6 +553,15 @@ impl Config {
         if let Some(c) = l.match_min_cosine {
             range_f(&mut p, "control.match_min_cosine", c, 0.0, 1.0, "");
         }
+        if let Some(n) = l.servo_min_matches {
+            if !(1..=crate::features::MAX_KEYPOINTS as i64).contains(&n) {
+                p.push(format!(
+                    "control.servo_min_matches = {n} is out of range: allowed 1..={} (a match \
+                     count, at most the keypoints per image)",
+                    crate::features::MAX_KEYPOINTS
+                ));
+            }
+        }
         // A threshold of the rule not in use would be silently ignored.
         let rule = l.match_rule.unwrap_or(MatchRuleKind::Cosine);
         if rule == MatchRuleKind::Cosine && l.match_ratio.is_some() {
@@ -654,6 +669,15 @@ impl Config {
                 ratio: c.match_ratio.map_or(DEFAULT_RATIO, |v| v as f32),
             },
         }
+    }
+
+    /// The servo gate of the hand-written policies (`control.servo_min_matches`, else the
+    /// matcher's default).
+    pub fn servo_min_matches(&self) -> usize {
+        self.control.servo_min_matches.map_or_else(
+            || crate::placeholder::default_servo_min_matches(self.match_rule()),
+            |n| n as usize,
+        )
     }
 
     /// Takes a policy's observation (keypoints per image and matcher) for the keys left
@@ -886,6 +910,31 @@ mod tests {
     }
 
     use super::*;
+
+    #[test]
+    fn servo_gate_defaults_by_matcher_and_checks_its_range() {
+        let mut c = Config::default();
+        assert_eq!(
+            c.servo_min_matches(),
+            crate::placeholder::COSINE_SERVO_MIN_MATCHES
+        );
+        c.control.match_rule = Some(MatchRuleKind::Ratio);
+        assert_eq!(
+            c.servo_min_matches(),
+            crate::placeholder::RATIO_SERVO_MIN_MATCHES
+        );
+        let c: Config = toml::from_str("[control]\nservo_min_matches = 25\n").unwrap();
+        assert_eq!(c.servo_min_matches(), 25);
+        for bad in [0, 257] {
+            let mut c = Config::default();
+            c.control.servo_min_matches = Some(bad);
+            let e = c.validate().unwrap_err().join("; ");
+            assert!(
+                e.contains("control.servo_min_matches") && e.contains(&bad.to_string()),
+                "{e}"
+            );
+        }
+    }
 
     #[test]
     fn logistic_arrival_parses_and_is_checked() {

@@ -4,7 +4,7 @@
 //! timing, matching and CLI run end to end, but they are not the method. Their names
 //! (`placeholder-patch`, `placeholder-servo`) appear in every run summary.
 
-use crate::features::{Features, Keypoint, PAPER_KEYPOINTS};
+use crate::features::{Features, Keypoint, MatchRule, PAPER_KEYPOINTS};
 use crate::msg::{Action, Frame};
 use crate::perception::{Extractor, PerceptionError};
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
@@ -218,16 +218,47 @@ fn global_descriptor(luma: &[f32], w: usize, h: usize, out: &mut Features) {
     }
 }
 
+/// The fewest matches at which the hand-written policies servo on them, with the ratio test:
+/// it keeps almost no wrong matches (0.1 raw matches at a val start, `kprl-eval match-range`).
+pub const RATIO_SERVO_MIN_MATCHES: usize = 3;
+/// The same with XFeat's cosine rule at K = 256. That rule keeps many wrong matches (23.8 raw
+/// at a val start, 1.0 of them correct, against 66.2 at 1 m and 106.4 at 0.5 m), so 3 says
+/// nothing. Chosen on the val episodes with `builtin:scan-memory` (`scripts/servo_gate.sh`,
+/// `docs/matching.md`): success rises with the gate up to 130 and stays there.
+pub const COSINE_SERVO_MIN_MATCHES: usize = 130;
+
+/// The default servo gate for `rule` (`control.servo_min_matches` when unset).
+pub fn default_servo_min_matches(rule: MatchRule) -> usize {
+    match rule {
+        MatchRule::Ratio { .. } => RATIO_SERVO_MIN_MATCHES,
+        MatchRule::Cosine { .. } => COSINE_SERVO_MIN_MATCHES,
+    }
+}
+
 /// PLACEHOLDER policy: a hand-written visual-servo rule on the matches, not a learned policy.
-/// With at least 3 matches it turns toward the goal's keypoint displacement and otherwise
-/// moves forward; with fewer it explores (forward a few steps, then a turn).
-#[derive(Default)]
+/// With at least `min_matches` matches it turns toward the goal's keypoint displacement and
+/// otherwise moves forward; with fewer it explores (forward a few steps, then a turn).
 pub struct ServoPolicy {
     steps_without_matches: u32,
+    min_matches: usize,
+}
+
+impl Default for ServoPolicy {
+    fn default() -> Self {
+        ServoPolicy::with_min_matches(RATIO_SERVO_MIN_MATCHES)
+    }
 }
 
 impl ServoPolicy {
     pub const NAME: &'static str = "placeholder-servo";
+
+    /// Servos with at least `min_matches` matches (`control.servo_min_matches`).
+    pub fn with_min_matches(min_matches: usize) -> Self {
+        ServoPolicy {
+            steps_without_matches: 0,
+            min_matches: min_matches.max(1),
+        }
+    }
 }
 
 impl Policy for ServoPolicy {
@@ -241,7 +272,7 @@ impl Policy for ServoPolicy {
         let m = input.matches;
         let n = m.n_match();
         let mut logits = [0.0f32; Action::COUNT];
-        if n >= 3 {
+        if n >= self.min_matches {
             self.steps_without_matches = 0;
             // du = goal_x - obs_x: positive means the scene must shift right in the image,
             // which a left (counter-clockwise) turn does.
@@ -270,7 +301,7 @@ impl Policy for ServoPolicy {
 }
 
 /// PLACEHOLDER policy, a diagnostic: can the global descriptor alone lead the robot to the
-/// goal from where no keypoint matches? With at least 3 matches it is [`ServoPolicy`]. With
+/// goal from where no keypoint matches? With enough matches it is [`ServoPolicy`]. With
 /// fewer it scans: a full turn on the spot (31 left turns of ~11.5 degrees under the
 /// simulator's actuation model) noting `1 - cos_dist(g_obs, g_goal)` at each heading, turns
 /// back to the most similar heading, drives [`ScanServoPolicy::ADVANCE`] steps forward, and
@@ -320,6 +351,15 @@ impl ScanServoPolicy {
             ..ScanServoPolicy::default()
         }
     }
+
+    /// Servos with at least `min_matches` matches (`control.servo_min_matches`).
+    pub fn with_min_matches(signal: ScanSignal, min_matches: usize) -> Self {
+        ScanServoPolicy {
+            signal,
+            servo: ServoPolicy::with_min_matches(min_matches),
+            ..ScanServoPolicy::default()
+        }
+    }
     /// Left turns in one scan (~360 degrees).
     pub const SCAN_TURNS: u32 = 31;
     /// Forward steps (0.25 m each) between scans.
@@ -334,13 +374,13 @@ impl Policy for ScanServoPolicy {
         }
     }
     fn reset(&mut self) {
-        *self = ScanServoPolicy::new(self.signal);
+        *self = ScanServoPolicy::with_min_matches(self.signal, self.servo.min_matches);
     }
     fn uses_template(&self) -> bool {
         self.signal == ScanSignal::Template
     }
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
-        if input.matches.n_match() >= 3 {
+        if input.matches.n_match() >= self.servo.min_matches {
             (self.scan_step, self.turns_left, self.forward_left) = (0, 0, 0);
             return self.servo.step(input, out);
         }
@@ -406,6 +446,13 @@ pub struct ScanMemoryPolicy {
 
 impl ScanMemoryPolicy {
     pub const NAME: &'static str = "placeholder-scan-memory";
+
+    /// Servos with at least `min_matches` matches (`control.servo_min_matches`).
+    pub fn with_min_matches(min_matches: usize) -> Self {
+        ScanMemoryPolicy {
+            servo: ServoPolicy::with_min_matches(min_matches),
+        }
+    }
 }
 
 impl Policy for ScanMemoryPolicy {
@@ -419,7 +466,7 @@ impl Policy for ScanMemoryPolicy {
         true
     }
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
-        if input.matches.n_match() >= 3 {
+        if input.matches.n_match() >= self.servo.min_matches {
             return self.servo.step(input, out);
         }
         let m = &input.memory;
@@ -449,7 +496,62 @@ fn one_hot(action: Action, out: &mut PolicyOutput) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::features::{match_features, DescriptorCode, MatchSet};
+    use crate::features::{match_features, DescriptorCode, MatchPair, MatchSet};
+
+    /// Below the gate the hand-written policies search; from it on they servo. With the
+    /// matches shifted left (du < 0) the servo turns right, while a fresh search turns
+    /// left, so the action tells which branch ran. The gate follows the matcher.
+    #[test]
+    fn the_servo_gate_decides_between_servoing_and_searching() {
+        use crate::policy::{Policy, PolicyInput, PolicyOutput};
+        let gate = default_servo_min_matches(MatchRule::default());
+        assert_eq!(gate, COSINE_SERVO_MIN_MATCHES);
+        assert_eq!(
+            default_servo_min_matches(MatchRule::Ratio { ratio: 0.8 }),
+            RATIO_SERVO_MIN_MATCHES
+        );
+        let matches = |n: usize| {
+            let mut m = MatchSet::default();
+            for i in 0..n {
+                let _ = m.pairs.push(MatchPair {
+                    obs: i as u16,
+                    goal: i as u16,
+                });
+                m.rows[i][2] = -0.2;
+                m.mask[i] = 1.0;
+            }
+            m
+        };
+        let act = |p: &mut dyn Policy, m: &MatchSet| {
+            let input = PolicyInput {
+                matches: m,
+                g_obs: &[1.0, 0.0],
+                g_goal: &[1.0, 0.0],
+                w_global: 0.5,
+                memory: Default::default(),
+                template: Default::default(),
+            };
+            let mut out = PolicyOutput::default();
+            p.reset();
+            p.step(&input, &mut out).unwrap();
+            out.greedy_action()
+        };
+        let mut policies: [Box<dyn Policy>; 3] = [
+            Box::new(ScanMemoryPolicy::with_min_matches(gate)),
+            Box::new(ScanServoPolicy::with_min_matches(ScanSignal::Global, gate)),
+            Box::new(ServoPolicy::with_min_matches(gate)),
+        ];
+        for p in policies.iter_mut() {
+            let name = p.name().to_string();
+            assert_eq!(
+                act(p.as_mut(), &matches(gate)),
+                Action::TurnRight,
+                "{name} at the gate"
+            );
+            let below = act(p.as_mut(), &matches(gate - 1));
+            assert_ne!(below, Action::TurnRight, "{name} below the gate");
+        }
+    }
 
     /// The template signal: the scan picks the best template score (not the global
     /// similarity), and an advance re-aims at an off-centre window at most

@@ -318,6 +318,10 @@ struct ExtractorArgs {
     /// 0.82 for cosine, 0.8 for ratio).
     #[arg(long)]
     match_threshold: Option<f32>,
+    /// A scan teacher servos on the matches from this many on, as the runtime's
+    /// `control.servo_min_matches` (default: 130 with the cosine rule, 3 with the ratio test).
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=runtime::features::MAX_KEYPOINTS as i64))]
+    servo_min_matches: Option<u16>,
     /// Append the frame's 512-bin colour histogram to the global descriptor, as the
     /// runtime's `models.colour_histogram` (a distance signal beyond ~2 m in our scenes).
     #[arg(long)]
@@ -474,6 +478,7 @@ fn config_from_args(a: &TrainArgs, global_dim: usize) -> Result<TrainConfig> {
             },
             max_steps: a.max_steps,
             match_rule: a.ex.match_rule()?,
+            teacher_min_matches: a.ex.servo_min_matches()?,
             keypoints: a.ex.keypoints as usize,
             privileged_goal: a.privileged_goal,
             template_input: a.template_input,
@@ -567,6 +572,14 @@ impl ExtractorArgs {
             bail!("--match-threshold {t} is out of range: allowed (0, 1]");
         }
         Ok(MatchRule::from_parts(kind, t).expect("known rule"))
+    }
+
+    /// `--servo-min-matches`, else the matcher's default.
+    fn servo_min_matches(&self) -> Result<usize> {
+        Ok(match self.servo_min_matches {
+            Some(n) => n as usize,
+            None => runtime::placeholder::default_servo_min_matches(self.match_rule()?),
+        })
     }
 
     fn environments(&self) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
@@ -800,6 +813,7 @@ fn probe(p: ProbeArgs) -> Result<()> {
     cfg.colour_histogram = p.ex.colour_histogram;
     cfg.env.privileged_goal = p.privileged_goal;
     cfg.env.teacher = p.teacher.teacher();
+    cfg.env.teacher_min_matches = p.ex.servo_min_matches()?;
     cfg.env.template_input = p.template_input;
     cfg.env.memory_input = p.memory_input;
     cfg.arch = cfg

@@ -54,11 +54,15 @@ pub enum Teacher {
 
 impl Teacher {
     /// The hand-written policy this teacher runs, if it is one.
-    fn policy(self) -> Option<Box<dyn Policy + Send>> {
+    /// `min_matches` is its servo gate (`control.servo_min_matches`).
+    fn policy(self, min_matches: usize) -> Option<Box<dyn Policy + Send>> {
         match self {
             Teacher::Oracle => None,
-            Teacher::ScanTemplate => Some(Box::new(ScanServoPolicy::new(ScanSignal::Template))),
-            Teacher::ScanMemory => Some(Box::new(ScanMemoryPolicy::default())),
+            Teacher::ScanTemplate => Some(Box::new(ScanServoPolicy::with_min_matches(
+                ScanSignal::Template,
+                min_matches,
+            ))),
+            Teacher::ScanMemory => Some(Box::new(ScanMemoryPolicy::with_min_matches(min_matches))),
         }
     }
 }
@@ -93,6 +97,10 @@ pub struct EnvConfig {
     /// Who labels [`Obs::expert`].
     #[serde(default)]
     pub teacher: Teacher,
+    /// A scan teacher's servo gate: it servos on the matches from this many on (the
+    /// runtime's `control.servo_min_matches`). Absent in older run configs, which all used 3.
+    #[serde(default = "ratio_servo_gate")]
+    pub teacher_min_matches: usize,
     /// The scan memory's free-space rules ([`runtime::scan_memory::OpenGate`]; default off,
     /// as in older runs).
     #[serde(default)]
@@ -109,6 +117,10 @@ fn task_start_range() -> [f64; 2] {
 
 fn ratio_0_8() -> MatchRule {
     MatchRule::Ratio { ratio: 0.8 }
+}
+
+fn ratio_servo_gate() -> usize {
+    runtime::placeholder::RATIO_SERVO_MIN_MATCHES
 }
 
 fn paper_keypoints() -> usize {
@@ -235,7 +247,7 @@ impl<E: Extractor> Worker<E> {
                 sim: SimBackend::from_shared_scene(scene, wk.sim_cfg.clone()),
                 goal: Features::boxed(w, h, d),
                 template: GoalTemplate::new(w, h),
-                teacher: cfg.teacher.policy(),
+                teacher: cfg.teacher.policy(cfg.teacher_min_matches),
                 memory: ScanMemory::new(cfg.scan_gate),
                 n_prev: 0,
                 d_prev: 0.0,
@@ -480,6 +492,8 @@ mod tests {
         }
     }
 
+    use runtime::placeholder::default_servo_min_matches;
+
     /// A training env with the template row, labelled by `teacher`.
     fn teacher_env(max_steps: u32, teacher: Teacher, memory_input: bool) -> EnvConfig {
         EnvConfig {
@@ -495,6 +509,7 @@ mod tests {
             template_input: true,
             memory_input,
             teacher,
+            teacher_min_matches: default_servo_min_matches(MatchRule::default()),
             scan_gate: Default::default(),
             start_range_m: task_start_range(),
         }
@@ -510,11 +525,17 @@ mod tests {
         let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
         let ex = PatchExtractor::new(160, 120);
         let gdim = ex.global_dim();
-        let cfg = teacher_env(40, Teacher::ScanTemplate, false);
+        // The placeholder extractor matches only a handful of keypoints: with the cosine
+        // rule's gate the teacher would never servo, so this uses the ratio-scale gate.
+        let gate = runtime::placeholder::RATIO_SERVO_MIN_MATCHES;
+        let cfg = EnvConfig {
+            teacher_min_matches: gate,
+            ..teacher_env(40, Teacher::ScanTemplate, false)
+        };
         let mut wk = Worker::new(ex, vec![scene], 1, cfg, 9);
         let mut obs = vec![Obs::new(gdim)];
         wk.reset_all(&mut obs).unwrap();
-        let mut mirror = ScanServoPolicy::new(ScanSignal::Template);
+        let mut mirror = ScanServoPolicy::with_min_matches(ScanSignal::Template, gate);
         let (mut overruled, mut differs_from_oracle, mut kinds) = (0, 0, [0; 3]);
         for step in 0..120 {
             let o = &obs[0];
@@ -571,7 +592,8 @@ mod tests {
         let mut obs = vec![Obs::new(gdim)];
         wk.reset_all(&mut obs).unwrap();
         let mut memory = ScanMemory::default();
-        let mut mirror = ScanMemoryPolicy::default();
+        let gate = default_servo_min_matches(MatchRule::default());
+        let mut mirror = ScanMemoryPolicy::with_min_matches(gate);
         let (mut kinds, mut circles) = ([0; 3], 0);
         for step in 0..200 {
             let o = &obs[0];
