@@ -224,7 +224,8 @@ pub const RATIO_SERVO_MIN_MATCHES: usize = 3;
 /// The same with XFeat's cosine rule at K = 256. That rule keeps many wrong matches (23.8 raw
 /// at a val start, 1.0 of them correct, against 66.2 at 1 m and 106.4 at 0.5 m), so 3 says
 /// nothing. Chosen on the val episodes with `builtin:scan-memory` (`scripts/servo_gate.sh`,
-/// `docs/matching.md`): success rises with the gate up to 130 and stays there.
+/// `docs/matching.md`): success rises with the gate, within the noise, up to 130 and stays
+/// there.
 pub const COSINE_SERVO_MIN_MATCHES: usize = 130;
 
 /// The default servo gate for `rule` (`control.servo_min_matches` when unset).
