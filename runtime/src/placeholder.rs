@@ -4,7 +4,7 @@
 //! timing, matching and CLI run end to end, but they are not the method. Their names
 //! (`placeholder-patch`, `placeholder-servo`) appear in every run summary.
 
-use crate::features::{Features, Keypoint, MatchRule, PAPER_KEYPOINTS};
+use crate::features::{Features, Keypoint, MatchRule, MatchSet, PAPER_KEYPOINTS};
 use crate::msg::{Action, Frame};
 use crate::perception::{Extractor, PerceptionError};
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
@@ -260,6 +260,11 @@ impl ServoPolicy {
             min_matches: min_matches.max(1),
         }
     }
+
+    /// Whether there are enough matches to servo on (the gate).
+    fn sees_goal(&self, matches: &MatchSet) -> bool {
+        matches.n_match() >= self.min_matches
+    }
 }
 
 impl Policy for ServoPolicy {
@@ -273,7 +278,7 @@ impl Policy for ServoPolicy {
         let m = input.matches;
         let n = m.n_match();
         let mut logits = [0.0f32; Action::COUNT];
-        if n >= self.min_matches {
+        if self.sees_goal(m) {
             self.steps_without_matches = 0;
             // du = goal_x - obs_x: positive means the scene must shift right in the image,
             // which a left (counter-clockwise) turn does.
@@ -381,7 +386,7 @@ impl Policy for ScanServoPolicy {
         self.signal == ScanSignal::Template
     }
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
-        if input.matches.n_match() >= self.servo.min_matches {
+        if self.servo.sees_goal(input.matches) {
             (self.scan_step, self.turns_left, self.forward_left) = (0, 0, 0);
             return self.servo.step(input, out);
         }
@@ -467,7 +472,7 @@ impl Policy for ScanMemoryPolicy {
         true
     }
     fn step(&mut self, input: &PolicyInput<'_>, out: &mut PolicyOutput) -> Result<(), PolicyError> {
-        if input.matches.n_match() >= self.servo.min_matches {
+        if self.servo.sees_goal(input.matches) {
             return self.servo.step(input, out);
         }
         let m = &input.memory;
@@ -497,7 +502,7 @@ fn one_hot(action: Action, out: &mut PolicyOutput) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::features::{match_features, DescriptorCode, MatchPair, MatchSet};
+    use crate::features::{match_features, DescriptorCode, MatchPair};
 
     /// Below the gate the hand-written policies search; from it on they servo. With the
     /// matches shifted left (du < 0) the servo turns right, while a fresh search turns
