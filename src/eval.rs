@@ -383,7 +383,20 @@ pub fn evaluate(
     reward: RewardConfig,
 ) -> Result<EvalResult> {
     let threads = threads.clamp(1, episodes.len().max(1));
-    let detector = SelfArrival::from_config(&cfg.control);
+    // The self-decided rule's unset thresholds follow the matcher the row runs with, which
+    // may be its policy file's rather than `cfg`'s.
+    let mut row_cfg = cfg.clone();
+    row_cfg.models.extractor = spec.extractor.clone();
+    row_cfg.models.policy = spec.policy.clone();
+    wiring::adopt_policy_observation(&mut row_cfg)?;
+    let detector = SelfArrival::from_config(&row_cfg);
+    let spec = &EvalSpec {
+        arrival: match spec.arrival {
+            Arrival::SelfStop(_) => Arrival::SelfStop(detector),
+            a => a,
+        },
+        ..spec.clone()
+    };
     let shares: Vec<Result<Share>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads)
             .map(|k| s.spawn(move || run_share(spec, cfg, episodes, k, threads, reward, detector)))

@@ -213,10 +213,12 @@ pub struct ControlConfig {
     pub servo_min_matches: Option<i64>,
     /// Self-decided arrival rule (no oracle on a robot).
     pub arrival: ArrivalRule,
-    /// `arrival = "match-count"`: stop when this many keypoints match.
-    pub arrival_min_matches: i64,
-    /// `arrival = "logistic"`: the fitted detector (`kprl-train arrival` prints one).
-    pub arrival_logistic: crate::control::LogisticArrival,
+    /// `arrival = "match-count"`: stop when this many keypoints match. Unset: the count
+    /// fitted for the matcher (`control::MatchCountArrival::default_for`).
+    pub arrival_min_matches: Option<i64>,
+    /// `arrival = "logistic"`: the fitted detector (`kprl-train arrival` prints one). Unset:
+    /// the fit for the matcher (`control::LogisticArrival::default_for`).
+    pub arrival_logistic: Option<crate::control::LogisticArrival>,
     pub action_selection: ActionSelection,
     /// Seed of `action_selection = "sample"` (episode k uses a stream derived from seed, k).
     pub action_seed: i64,
@@ -315,8 +317,8 @@ impl Default for ControlConfig {
             match_ratio: None,
             servo_min_matches: None,
             arrival: ArrivalRule::Logistic,
-            arrival_min_matches: 15,
-            arrival_logistic: crate::control::LogisticArrival::DEFAULT,
+            arrival_min_matches: None,
+            arrival_logistic: None,
             action_selection: ActionSelection::Auto,
             action_seed: 0,
             template_score: crate::template::TemplateScore::default(),
@@ -601,40 +603,43 @@ impl Config {
             64,
             "steps",
         );
-        range_i(
-            &mut p,
-            "control.arrival_min_matches",
-            l.arrival_min_matches,
-            1,
-            crate::features::MAX_KEYPOINTS as i64,
-            "",
-        );
-        let lg = &l.arrival_logistic;
-        for (name, v) in [
-            ("control.arrival_logistic.bias", lg.bias),
-            ("control.arrival_logistic.w_match", lg.w_match),
-            ("control.arrival_logistic.w_cos", lg.w_cos),
-        ] {
-            if !v.is_finite() {
-                p.push(format!("{name} = {v} is not a finite number"));
-            }
+        if let Some(n) = l.arrival_min_matches {
+            range_i(
+                &mut p,
+                "control.arrival_min_matches",
+                n,
+                1,
+                crate::features::MAX_KEYPOINTS as i64,
+                "",
+            );
         }
-        range_i(
-            &mut p,
-            "control.arrival_logistic.match_scale",
-            lg.match_scale as i64,
-            1,
-            crate::features::MAX_KEYPOINTS as i64,
-            "",
-        );
-        range_f(
-            &mut p,
-            "control.arrival_logistic.p_min",
-            lg.p_min as f64,
-            0.0,
-            1.0,
-            "",
-        );
+        if let Some(lg) = &l.arrival_logistic {
+            for (name, v) in [
+                ("control.arrival_logistic.bias", lg.bias),
+                ("control.arrival_logistic.w_match", lg.w_match),
+                ("control.arrival_logistic.w_cos", lg.w_cos),
+            ] {
+                if !v.is_finite() {
+                    p.push(format!("{name} = {v} is not a finite number"));
+                }
+            }
+            range_i(
+                &mut p,
+                "control.arrival_logistic.match_scale",
+                lg.match_scale as i64,
+                1,
+                crate::features::MAX_KEYPOINTS as i64,
+                "",
+            );
+            range_f(
+                &mut p,
+                "control.arrival_logistic.p_min",
+                lg.p_min as f64,
+                0.0,
+                1.0,
+                "",
+            );
+        }
         range_i(
             &mut p,
             "control.action_seed",
@@ -669,6 +674,22 @@ impl Config {
                 ratio: c.match_ratio.map_or(DEFAULT_RATIO, |v| v as f32),
             },
         }
+    }
+
+    /// The match-count arrival threshold (`control.arrival_min_matches`, else the matcher's
+    /// default).
+    pub fn arrival_min_matches(&self) -> usize {
+        self.control.arrival_min_matches.map_or_else(
+            || crate::control::MatchCountArrival::default_for(self.match_rule()),
+            |n| n as usize,
+        )
+    }
+
+    /// The learned arrival detector (`control.arrival_logistic`, else the matcher's fit).
+    pub fn arrival_logistic(&self) -> crate::control::LogisticArrival {
+        self.control
+            .arrival_logistic
+            .unwrap_or_else(|| crate::control::LogisticArrival::default_for(self.match_rule()))
     }
 
     /// The servo gate of the hand-written policies (`control.servo_min_matches`, else the
@@ -805,12 +826,18 @@ impl Config {
         parse_firmware(&self.can.hardware_version)
     }
 
-    /// The effective configuration as TOML (what `kprl-run --print-config` shows).
+    /// The effective configuration as TOML (what `kprl-run --print-config` shows): the
+    /// thresholds that follow the matcher are printed with the values in use.
     pub fn to_toml(&self) -> String {
+        let mut resolved = self.clone();
+        let c = &mut resolved.control;
+        c.servo_min_matches = Some(self.servo_min_matches() as i64);
+        c.arrival_min_matches = Some(self.arrival_min_matches() as i64);
+        c.arrival_logistic = Some(self.arrival_logistic());
         let mut s = String::new();
         let _ = writeln!(s, "# kprl effective configuration");
         s.push_str(
-            &toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot print: {e}\n")),
+            &toml::to_string_pretty(&resolved).unwrap_or_else(|e| format!("# cannot print: {e}\n")),
         );
         s
     }
@@ -944,15 +971,15 @@ mod tests {
         )
         .unwrap();
         assert_eq!(c.control.arrival, ArrivalRule::Logistic);
-        assert_eq!(c.control.arrival_logistic.w_cos, -7.5);
+        assert_eq!(c.arrival_logistic().w_cos, -7.5);
         // Written before match_scale existed: fitted at 48.
-        assert_eq!(c.control.arrival_logistic.match_scale, 48);
+        assert_eq!(c.arrival_logistic().match_scale, 48);
         let c = Config::from_toml_str(
             "[control]\narrival_logistic = { bias = 1.5, w_match = 8.0, w_cos = -7.5, match_scale = 256, p_min = 0.6 }\n",
             "x",
         )
         .unwrap();
-        assert_eq!(c.control.arrival_logistic.match_scale, 256);
+        assert_eq!(c.arrival_logistic().match_scale, 256);
         let err = |text: &str| Config::from_toml_str(text, "x").unwrap_err().to_string();
         let msg = err("[control]\narrival_logistic = { bias = 1.5, w_match = 8.0, w_cos = -7.5, match_scale = 0, p_min = 0.5 }\n");
         assert!(
@@ -1145,6 +1172,16 @@ mod tests {
         c.control.latency_ms = 33.5;
         c.control.overrun_policy = OverrunPolicy::Stop;
         let text = c.to_toml();
-        assert_eq!(Config::from_toml_str(&text, "printed").unwrap(), c);
+        let back = Config::from_toml_str(&text, "printed").unwrap();
+        // The matcher-following thresholds come back set to the values in use.
+        assert_eq!(back.to_toml(), text);
+        assert_eq!(back.arrival_logistic(), c.arrival_logistic());
+        assert_eq!(back.arrival_min_matches(), c.arrival_min_matches());
+        assert_eq!(back.servo_min_matches(), c.servo_min_matches());
+        let mut unset = back.clone();
+        unset.control.servo_min_matches = None;
+        unset.control.arrival_min_matches = None;
+        unset.control.arrival_logistic = None;
+        assert_eq!(unset, c);
     }
 }

@@ -202,6 +202,23 @@ pub struct MatchCountArrival {
     pub min_matches: usize,
 }
 
+impl MatchCountArrival {
+    /// The published deployed variant's count, kept for the ratio matcher at 48 keypoints.
+    pub const RATIO_MIN_MATCHES: usize = 15;
+    /// The smallest count whose false-positive rate on the `kprl-train arrival` views stays
+    /// at or below 0.01 with the default matcher (cosine 0.82, 256 keypoints): precision
+    /// 0.807, recall 0.302 on those views.
+    pub const COSINE_MIN_MATCHES: usize = 121;
+
+    /// The count used when `control.arrival_min_matches` is unset.
+    pub fn default_for(rule: crate::features::MatchRule) -> usize {
+        match rule {
+            crate::features::MatchRule::Cosine { .. } => Self::COSINE_MIN_MATCHES,
+            crate::features::MatchRule::Ratio { .. } => Self::RATIO_MIN_MATCHES,
+        }
+    }
+}
+
 impl ArrivalCheck for MatchCountArrival {
     fn arrived(&mut self, record: &StepRecord) -> bool {
         record.n_match >= self.min_matches
@@ -231,16 +248,34 @@ pub struct LogisticArrival {
 impl LogisticArrival {
     /// Fitted by `kprl-train arrival` (defaults: 100 goals x 24 views in each of the 8
     /// training scenes, `--max-fpr 0.01`, seed 1) for the default extractor (XFeat f32,
-    /// 160x120, 1x) and the shipped policy's matcher (ratio 0.8, 48 keypoints): precision
-    /// 0.773, recall 0.256 on those views. Another extractor, matcher or K needs its own fit
-    /// (`kprl-train arrival` fits at `match_scale` = K). See `models/policy/MODEL_CARD.md`.
-    pub const DEFAULT: LogisticArrival = LogisticArrival {
+    /// 160x120, 1x) and the default matcher (cosine 0.82, 256 keypoints): precision
+    /// 0.805, recall 0.309 on those views. See `docs/arrival.md`.
+    pub const COSINE_K256: LogisticArrival = LogisticArrival {
+        bias: -3.689_056_2,
+        w_match: 9.818_205,
+        match_scale: 256,
+        w_cos: -1.558_520_3,
+        p_min: 0.589_178_8,
+    };
+
+    /// The same fit for the ratio matcher (0.8) at 48 keypoints: precision 0.773, recall
+    /// 0.256 on those views.
+    pub const RATIO_K48: LogisticArrival = LogisticArrival {
         bias: 1.836_030_1,
         w_match: 8.385_293,
         match_scale: PAPER_KEYPOINTS as u32,
         w_cos: -7.621_910_6,
         p_min: 0.613_152_1,
     };
+
+    /// The detector used when `control.arrival_logistic` is unset: the fit for the
+    /// matcher's rule. Another extractor or K needs its own fit (`kprl-train arrival`).
+    pub fn default_for(rule: crate::features::MatchRule) -> LogisticArrival {
+        match rule {
+            crate::features::MatchRule::Cosine { .. } => Self::COSINE_K256,
+            crate::features::MatchRule::Ratio { .. } => Self::RATIO_K48,
+        }
+    }
 
     fn paper_scale() -> u32 {
         PAPER_KEYPOINTS as u32
@@ -276,12 +311,14 @@ pub enum SelfArrival {
 }
 
 impl SelfArrival {
-    pub fn from_config(c: &crate::config::ControlConfig) -> Self {
-        match c.arrival {
+    /// The configured rule; unset thresholds follow the matcher (see
+    /// [`MatchCountArrival::default_for`] and [`LogisticArrival::default_for`]).
+    pub fn from_config(c: &crate::config::Config) -> Self {
+        match c.control.arrival {
             crate::config::ArrivalRule::MatchCount => SelfArrival::MatchCount(MatchCountArrival {
-                min_matches: c.arrival_min_matches as usize,
+                min_matches: c.arrival_min_matches(),
             }),
-            crate::config::ArrivalRule::Logistic => SelfArrival::Logistic(c.arrival_logistic),
+            crate::config::ArrivalRule::Logistic => SelfArrival::Logistic(c.arrival_logistic()),
         }
     }
 
@@ -743,15 +780,35 @@ mod tests {
         assert!(wide.probability(200, 1.0) > wide.probability(48, 1.0));
         assert_eq!(wide.probability(500, 1.0), wide.probability(256, 1.0));
         assert!((wide.probability(256, 1.0) - lg.probability(48, 1.0)).abs() < 1e-6);
-        let mut c = crate::config::Config::default().control;
+        let mut c = crate::config::Config::default();
         assert_eq!(
             SelfArrival::from_config(&c),
-            SelfArrival::Logistic(LogisticArrival::DEFAULT)
+            SelfArrival::Logistic(LogisticArrival::COSINE_K256)
         );
-        c.arrival_logistic = lg;
+        c.control.match_rule = Some(crate::config::MatchRuleKind::Ratio);
+        assert_eq!(
+            SelfArrival::from_config(&c),
+            SelfArrival::Logistic(LogisticArrival::RATIO_K48)
+        );
+        c.control.arrival_logistic = Some(lg);
         assert_eq!(SelfArrival::from_config(&c), rule);
-        c.arrival = crate::config::ArrivalRule::MatchCount;
+        c.control.arrival = crate::config::ArrivalRule::MatchCount;
+        c.control.arrival_min_matches = Some(15);
         assert_eq!(SelfArrival::from_config(&c), count);
+        c.control.arrival_min_matches = None;
+        assert_eq!(
+            SelfArrival::from_config(&c),
+            SelfArrival::MatchCount(MatchCountArrival {
+                min_matches: MatchCountArrival::RATIO_MIN_MATCHES
+            })
+        );
+        c.control.match_rule = None;
+        assert_eq!(
+            SelfArrival::from_config(&c),
+            SelfArrival::MatchCount(MatchCountArrival {
+                min_matches: MatchCountArrival::COSINE_MIN_MATCHES
+            })
+        );
         assert!(rule.describe().contains("logistic"));
     }
 

@@ -345,7 +345,7 @@ fn run_table(cli: TableArgs) -> Result<()> {
         r_success: cli.r_success,
     };
     let mut results = Vec::new();
-    let self_stop = Arrival::SelfStop(runtime::control::SelfArrival::from_config(&cfg.control));
+    let self_stop = Arrival::SelfStop(runtime::control::SelfArrival::from_config(&cfg));
     let arrivals = match cli.arrival {
         ArrivalArg::Oracle => vec![Arrival::Oracle],
         ArrivalArg::SelfStop => vec![self_stop],

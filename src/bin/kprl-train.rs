@@ -751,7 +751,8 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
     let fitted = quality(&samples, |s| {
         model.probability(s.n_match as usize, s.cos_dist) >= model.p_min
     });
-    let rule15 = quality(&samples, |s| s.n_match >= 15);
+    let count_min = sim_backend::train::arrival::fit_count(&samples, a.max_fpr);
+    let count = quality(&samples, |s| s.n_match as usize >= count_min);
     eprintln!(
         "kprl-train arrival: {} views ({} successes) through {} in {:.0} s",
         samples.len(),
@@ -764,8 +765,8 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         fitted.precision, fitted.recall, fitted.false_positive_rate
     );
     println!(
-        "n_match >= 15:   precision {:.3} recall {:.3} false-positive rate {:.4}",
-        rule15.precision, rule15.recall, rule15.false_positive_rate
+        "n_match >= {count_min}: precision {:.3} recall {:.3} false-positive rate {:.4}",
+        count.precision, count.recall, count.false_positive_rate
     );
     println!(
         "\ngoal signal by distance and heading error ({} keypoints per image):\n{}\n",
@@ -773,7 +774,7 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         sim_backend::train::arrival::signal_by_distance(&samples)
     );
     println!(
-        "[control]\narrival = \"logistic\"\narrival_logistic = {{ bias = {}, w_match = {}, w_cos = {}, match_scale = {}, p_min = {} }}",
+        "[control]\narrival = \"logistic\"\narrival_logistic = {{ bias = {}, w_match = {}, w_cos = {}, match_scale = {}, p_min = {} }}\n# or arrival = \"match-count\" with\narrival_min_matches = {count_min}",
         model.bias, model.w_match, model.w_cos, model.match_scale, model.p_min
     );
     if let Some(path) = &a.json {
@@ -787,7 +788,8 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
             "seed": a.seed,
             "model": model,
             "fitted": fitted,
-            "n_match_15": rule15,
+            "count_min_matches": count_min,
+            "count": count,
             "samples": samples,
         });
         std::fs::write(path, serde_json::to_string(&doc)?)

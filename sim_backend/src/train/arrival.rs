@@ -335,6 +335,21 @@ pub fn fit(
     Ok(LogisticArrival { p_min, ..model })
 }
 
+/// The match-count rule's threshold (`control.arrival_min_matches`): the smallest count
+/// whose false-positive rate on `samples` stays at or below `max_fpr`.
+pub fn fit_count(samples: &[ArrivalSample], max_fpr: f64) -> usize {
+    let negatives = samples.iter().filter(|s| !s.success).count();
+    let allowed = (max_fpr * negatives as f64).floor() as usize;
+    let mut counts: Vec<usize> = samples
+        .iter()
+        .filter(|s| !s.success)
+        .map(|s| s.n_match as usize)
+        .collect();
+    counts.sort_unstable_by(|a, b| b.cmp(a));
+    // `n_match >= t` fires on the negatives with counts >= t: above the allowed-th highest.
+    counts.get(allowed).map_or(1, |&c| c + 1)
+}
+
 /// `m x = b` for a 3x3 `m` by Cramer's rule (`None` if singular).
 fn solve3(m: &[[f64; 3]; 3], b: &[f64; 3]) -> Option<[f64; 3]> {
     let det = |m: &[[f64; 3]; 3]| {
@@ -480,5 +495,20 @@ mod tests {
         let loose = fit(&s, 0.1, 48).unwrap();
         assert!(loose.p_min < m.p_min);
         assert!(fit(&s[..1], 0.01, 48).is_err());
+    }
+
+    #[test]
+    fn count_threshold_is_the_smallest_within_the_false_positive_budget() {
+        // Negatives at 10, 20, ..., 100 matches; positives at 150.
+        let mut s: Vec<ArrivalSample> = (1..=10).map(|k| sample(10 * k, 0.5, false)).collect();
+        s.push(sample(150, 0.1, true));
+        // No false positive allowed: above the highest negative.
+        assert_eq!(fit_count(&s, 0.0), 101);
+        // One of ten allowed: the highest negative may fire, the second may not.
+        assert_eq!(fit_count(&s, 0.1), 91);
+        let q = quality(&s, |x| x.n_match as usize >= fit_count(&s, 0.1));
+        assert!(q.false_positive_rate <= 0.1 && q.recall == 1.0);
+        // Everything allowed: every view fires.
+        assert_eq!(fit_count(&s, 1.0), 1);
     }
 }
