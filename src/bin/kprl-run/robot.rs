@@ -153,7 +153,7 @@ pub fn run(
     let mut results = Vec::new();
     let mut fault = None;
     for index in 0..args.episodes {
-        let mut arrival = SelfArrival::from_config(&cfg);
+        let mut arrival = SelfArrival::from_config(cfg);
         let result = if rec.is_some() || live.is_some() {
             for r in rec.iter_mut().chain(live.iter_mut()) {
                 r.begin_episode(recorder::EpisodeStart {

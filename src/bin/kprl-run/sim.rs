@@ -524,7 +524,7 @@ fn run_with<K: Clock + Clone + Send + Sync + 'static>(
                 info: serde_json::json!({ "sim_episode": ep }),
             });
         }
-        let mut arrival_match = SelfArrival::from_config(&cfg);
+        let mut arrival_match = SelfArrival::from_config(cfg);
         let mut oracle = SimOracle(&sim);
         let arrival: &mut dyn ArrivalCheck = if args.self_stop {
             &mut arrival_match
