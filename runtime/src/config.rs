@@ -40,11 +40,11 @@ pub enum ActionSelection {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ArrivalRule {
-    /// `n_match >= control.arrival_min_matches` (the published deployed variant: 15).
+    /// `n_match >= control.arrival_min_matches` (the published deployed variant: 15 at 48
+    /// keypoints).
     MatchCount,
     /// `control.arrival_logistic`: P(arrived | n_match, cos_dist) >= p_min, fitted offline by
-    /// `kprl-train arrival` on training scenes (the default: on 240 held-out episodes it
-    /// stops the shipped policy successfully 1.8x as often as the match count).
+    /// `kprl-train arrival` on training scenes (the default; `docs/arrival.md`).
     Logistic,
 }
 
