@@ -133,3 +133,41 @@ fn a_policy_file_row_runs_and_reports_the_observation_it_was_trained_with() {
         r.matcher
     );
 }
+
+/// The self-stop rule's unset thresholds follow the matcher each row runs with: the shipped
+/// policy's row (ratio 0.8, 48 keypoints) stops by the detector fitted at 48, a builtin
+/// policy's row under the default config (cosine, 256) by the one fitted at 256.
+#[test]
+fn a_rows_self_stop_rule_follows_its_observation() {
+    use runtime::control::{LogisticArrival, SelfArrival};
+    if xfeat_or_skip().is_none() {
+        return;
+    }
+    let set = EpisodeSet::load(&repo_root().join("models/eval/test_episodes.json")).unwrap();
+    let mut cfg = Config::default();
+    cfg.control.max_steps = 3;
+    let reward = RewardConfig {
+        w_match: 0.1,
+        r_success: 10.0,
+    };
+    // What kprl-eval builds from --config before it knows the row's policy.
+    let from_config = Arrival::SelfStop(SelfArrival::from_config(&cfg));
+    for (policy, want) in [
+        ("keypointrl", LogisticArrival::RATIO_K48),
+        ("builtin:scan-memory", LogisticArrival::COSINE_K256),
+    ] {
+        let spec = EvalSpec {
+            algorithm: policy.into(),
+            extractor: "xfeat".into(),
+            policy: policy.into(),
+            arrival: from_config,
+        };
+        let r = evaluate(&spec, &cfg, &set.episodes[..1], 1, reward).unwrap();
+        assert_eq!(
+            r.spec.arrival,
+            Arrival::SelfStop(SelfArrival::Logistic(want)),
+            "{policy}"
+        );
+        assert_eq!(r.detector_rule, SelfArrival::Logistic(want).describe());
+    }
+}
