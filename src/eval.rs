@@ -374,7 +374,8 @@ pub fn sim_config(width: u32, height: u32) -> SimConfig {
     }
 }
 
-/// Evaluates `spec` on `episodes` with `threads` worker threads.
+/// Evaluates `spec` on `episodes` with `threads` worker threads. A self-stop row runs
+/// `cfg`'s rule as the row resolves it, after taking its policy file's observation.
 pub fn evaluate(
     spec: &EvalSpec,
     cfg: &Config,
