@@ -1,16 +1,15 @@
-//! Learned arrival detector: fits `runtime::control::LogisticArrival` on training-scene
-//! views around goals.
+//! Learned arrival detector: fits `runtime::control::LogisticArrival` (and the match-count
+//! threshold) on training-scene views around goals.
 //!
 //! A robot has no success signal, so it must decide from what it sees that it has arrived.
-//! The published rule (stop at `n_match >= 15`) almost never fires in our scenes at 160x120
-//! (recall 0.024 on the policy's own steps): near the goal only a handful of the 48
-//! keypoints match. The global descriptor carries more of it. This module samples views at
-//! random poses around goals of the training scenes — half of them near (within 1.5 m and
-//! 40 degrees of the goal pose, where the success boundary is), half anywhere within 4 m —
-//! labels each with the simulator's success test, and fits
-//! `P(success) = sigmoid(bias + w_match * n/48 + w_cos * cos_dist)` by Newton's method.
-//! The threshold is chosen for a false-positive rate on these (hard, nearby) negatives,
-//! because a single false stop ends an episode as a failure.
+//! How many matches mean "arrived" depends on the matcher: with the ratio test at 48
+//! keypoints a view far from the goal has almost none, with the cosine rule at 256 it has
+//! 15–26. This module samples views at random poses around goals of the training scenes —
+//! half of them near (within 1.5 m and 40 degrees of the goal pose, where the success
+//! boundary is), half anywhere within 4 m — labels each with the simulator's success test,
+//! and fits `P(success) = sigmoid(bias + w_match * min(n, S) / S + w_cos * cos_dist)` by
+//! Newton's method, S the match scale (K). Thresholds are chosen for a false-positive rate on
+//! these (hard, nearby) negatives, because a single false stop ends an episode as a failure.
 
 use std::sync::Arc;
 
