@@ -1,4 +1,4 @@
-//! Research (session 16): can a small convolutional network, trained on the simulator's
+//! Research: can a small convolutional network, trained on the simulator's
 //! free pose labels, tell from a view and the goal view whether the robot stands in front
 //! of the goal camera? The strongest untried lever a sceptic review named for issue 5.
 //!
@@ -135,7 +135,7 @@ fn main() -> anyhow::Result<()> {
         value("--views", 20)?,
         value("--epochs", 8)?,
     );
-    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let root = kprl::xfeat_files::repo_root();
     let r = Renderer::new(160, 120);
     let mut rng = Rng::new(16);
     let t0 = std::time::Instant::now();

@@ -1,4 +1,4 @@
-# Session 15 research (MODEL_CARD "Session 15"); input as in infront_from_circle.py.
+# Research; input as in infront_from_circle.py.
 # Advance segments (runs of F) in teacher traces: does the template score's change along
 # the advance tell approaching from receding?
 import glob, re, sys, json

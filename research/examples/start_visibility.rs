@@ -84,7 +84,7 @@ fn main() -> anyhow::Result<()> {
     let (wu, hu) = (w as usize, h as usize);
     let (mut goal_depth, mut depth) = (vec![0f32; wu * hu], vec![0f32; wu * hu]);
     let mut covis = Vec::new();
-    // `--ncc`: the template score before session 12 (plain cross-correlation).
+    // `--ncc`: the plain cross-correlation template score.
     let score = if args.iter().any(|a| a == "--ncc") {
         runtime::template::TemplateScore::Ncc
     } else {

@@ -1,4 +1,4 @@
-//! Research (session 16): do the extractor's global descriptors of a view and the goal view
+//! Research: do the extractor's global descriptors of a view and the goal view
 //! say whether the robot stands in front of the goal camera? A learned probe's data.
 //!
 //! Renders, per goal, views from random navigable points 1.5–5 m away, facing within 30
@@ -86,7 +86,7 @@ fn main() -> anyhow::Result<()> {
             .context("usage: infront_probe DIR")?,
     );
     std::fs::create_dir_all(&dir)?;
-    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let root = kprl::xfeat_files::repo_root();
     let mut ex = OnnxExtractor::load(
         &kprl::xfeat_files::ensure_xfeat(&root)?.0,
         &OnnxExtractorConfig::default(),

@@ -5,7 +5,7 @@
 //! headings, matches each view against the goal view (the runtime's extractor and matcher),
 //! and where an estimate exists compares it with the simulator's poses: the bearing to the
 //! goal, the goal's heading relative to the robot's, the side of the goal camera the robot
-//! is on (session 14's "in front" problem), and the floor-height distance guess.
+//! is on (the "in front of the goal camera" problem), and the floor-height distance guess.
 //!
 //! `cargo run --release --example relative_pose [-- --episodes FILE] [--inlier-px P]
 //! [--min-inliers N] [--near R] [--keypoints N] [--ratio R] [--extractor FILE [--upsample S]] [--limit N]

@@ -7,7 +7,7 @@
 //! one (0.5 = no signal), and how often facing the goal's way beats facing away.
 //!
 //! `cargo run --release --example global_signal [GOALS_PER_SCENE]` (default 20: 6,400 views,
-//! ~30 s). What it found is in README "Why (session 7)".
+//! ~30 s).
 use std::sync::Arc;
 
 use runtime::features::{colour_histogram_into, cosine_distance, Features, COLOUR_BINS};

@@ -1,6 +1,6 @@
 //! Research: what would knowing "I am in front of the goal" be worth to the scan?
 //!
-//! Session 14 found that the scan fails mostly where the robot stands in front of the goal
+//! The scan fails mostly where the robot stands in front of the goal
 //! camera, between the goal and what the goal image shows: it recognises that view and
 //! drives towards it, away from the goal. This runs an episode file with
 //! `builtin:scan-memory` (the config's scan rules) and, while the robot is more than

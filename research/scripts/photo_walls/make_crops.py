@@ -1,11 +1,11 @@
-# Session 16 research (MODEL_CARD "Session 16"): are the simulator's textures why keypoint
+# Research: are the simulator's textures why keypoint
 # matches die beyond 0.5 m? Photographs on the walls, to find out.
 #
 # Input: the sample images bundled in the scikit-image wheel (fetched from PyPI; not committed):
 #   pip download --no-deps scikit-image==0.26.0 -d /tmp/skw
 #   unzip -o -q /tmp/skw/scikit_image-*.whl 'skimage/data/*' -d /tmp/skw/ph
 #   python3 -m pip install pillow numpy
-#   python3 scripts/research/photo_walls/make_crops.py /tmp/skw/ph/skimage/data \
+#   python3 research/scripts/photo_walls/make_crops.py /tmp/skw/ph/skimage/data \
 #       /tmp/photos64.bin /tmp/photos64_native.bin
 # Outputs, N x 64 x 64 x 3 uint8 (sRGB, row-major):
 # - photos64.bin: one crop per 128x128 block of each of 22 images (mostly photographs, a few

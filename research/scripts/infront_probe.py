@@ -1,4 +1,4 @@
-# Session 16 research (MODEL_CARD "Session 16"): can a learned probe tell "in front of the
+# Research: can a learned probe tell "in front of the
 # goal camera" from a view and the goal view? Input written by
 #   cargo run --release --example infront_probe -- /tmp/probe
 # (9,600 fit views on non-test, non-val scenes; 1,600 on the val episodes' goals). Needs numpy

@@ -1,4 +1,4 @@
-# Session 15 research (MODEL_CARD "Session 15"). Input: the teacher's traces of all 160 val
+# Research. Input: the teacher's traces of all 160 val
 # episodes, written by:
 #   for i in $(seq 0 159); do target/release/examples/episode_trace --episodes \
 #     models/eval/val_episodes.json --config C --id $i > runs/s15/traces/$i.txt; done

@@ -19,8 +19,8 @@
 //! known camera height (the lowest triangulated points are on the floor).
 //!
 //! Everything is on the stack: no allocation, so it could run in the control loop. It lives
-//! in this research example, not in the runtime, until something there uses it (session 15
-//! found too few matches for it at the runtime's resolution; MODEL_CARD "Session 15").
+//! in this research example, not in the runtime, until something there uses it (too few matches
+//! reach it at the runtime's resolution from the start positions).
 use nalgebra::{Matrix2, Matrix4, SymmetricEigen, Vector2, Vector4};
 
 use runtime::features::{Features, MatchSet, MAX_KEYPOINTS};
