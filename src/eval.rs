@@ -363,7 +363,7 @@ fn run_share(
 
 /// The simulator settings of an evaluation at `width x height`: actuation noise on, noise
 /// seed 0 (each episode reseeds with its id). Research tools that claim to reproduce
-/// `kprl-eval` (`examples/headroom`, `examples/episode_trace`) take theirs from here.
+/// `kprl-eval` (`research/examples/headroom`, `research/examples/episode_trace`) take theirs from here.
 pub fn sim_config(width: u32, height: u32) -> SimConfig {
     SimConfig {
         width,

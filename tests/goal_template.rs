@@ -3,9 +3,8 @@
 //! see the goal? Ground truth is the renderer's depth ([`Pinhole::covisible`]).
 //!
 //! Keypoint matching recognises the goal from the start in ~0.4 % of these episodes and the
-//! global descriptor's best heading sees it in ~40 % of those where it is in view (README
-//! "Why (session 8)"); this test holds the template search to doing clearly better, and the
-//! learned score (session 12, the default) to beating plain cross-correlation.
+//! global descriptor's best heading sees it in ~40 % of those where it is in view; this test holds the template search to doing clearly better, and the
+//! learned score (the default) to beating plain cross-correlation.
 
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -918,7 +918,7 @@ fn global_recall(files: &ModelFiles) {
 /// `models.colour_histogram`: the global descriptor becomes `[VLAD, colour histogram] /
 /// sqrt(2)`, so its cosine distance is the mean of the two parts'; and on views around goals
 /// in held-out scenes it orders "1-2 m from the goal" before "3-5 m" more often than VLAD
-/// alone (measured on training scenes, `cargo run --release --example global_signal`:
+/// alone (measured on training scenes, `research/`: `cargo run --release --example global_signal`:
 /// AUC 0.85 vs 0.77 for 1-2 m against 3-4 m).
 #[test]
 fn colour_histogram_joins_the_global_descriptor() {

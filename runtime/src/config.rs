@@ -223,12 +223,12 @@ pub struct ControlConfig {
     /// Seed of `action_selection = "sample"` (episode k uses a stream derived from seed, k).
     pub action_seed: i64,
     /// How the goal template search scores a window: `"learned"` (the default; what
-    /// policies trained since session 12 saw) or `"ncc"` (plain cross-correlation, what
+    /// the shipped policy saw) or `"ncc"` (plain cross-correlation, what
     /// older policy files saw). A policy file with the template input records its own
     /// (`kprl.template_score`) and start-up refuses a mismatch.
     pub template_score: crate::template::TemplateScore,
     /// The scan memory heads for the best template view among those estimated at least
-    /// this free ahead (metres, [`crate::open_space`]); 0 = off (files before session 13).
+    /// this free ahead (metres, [`crate::open_space`]); 0 = off (what a policy file without `kprl.scan_gate` saw).
     /// The defaults of the three `scan_*` keys are what the shipped policy was trained with.
     /// A policy file with the memory input records its own (`kprl.scan_gate`) and
     /// start-up refuses a mismatch.
@@ -899,7 +899,7 @@ mod tests {
         .unwrap();
         let gate = crate::control::LoopConfig::from_config(&c).scan_gate;
         assert_eq!((gate.open_min_m, gate.stop_min_m), (1.0, 0.3));
-        // The default is what the shipped policy was trained with (session 13).
+        // The default is what the shipped policy was trained with.
         let d = crate::control::LoopConfig::default().scan_gate;
         assert_eq!((d.open_min_m, d.stop_min_m, d.extend_to), (1.0, 0.3, 8));
         let msg = Config::from_toml_str("[control]\nscan_stop_min_m = -0.5\n", "x")

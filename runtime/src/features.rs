@@ -618,8 +618,8 @@ pub const COLOUR_BINS: usize = 512;
 /// Hellinger kernel: cosine similarity of two such vectors is the Bhattacharyya coefficient
 /// of the colour distributions) and scaled to norm `norm`. Added to the global descriptor
 /// with `models.colour_histogram`: in our scenes XFeat-VLAD's distance to the goal stops
-/// growing beyond ~2 m, the colour histogram's keeps growing to 6 m (`cargo run --release
-/// --example global_signal`), so the global branch can tell nearer from farther there.
+/// growing beyond ~2 m, the colour histogram's keeps growing to 6 m (`research/`: `cargo run
+/// --release --example global_signal`), so the global branch can tell nearer from farther there.
 /// Never allocates; `rgb` is RGB8, any length divisible by 3.
 pub fn colour_histogram_into(rgb: &[u8], norm: f32, out: &mut [f32; COLOUR_BINS]) {
     let mut counts = [0u32; COLOUR_BINS];

@@ -2,7 +2,7 @@
 //!
 //! The scan heads for the heading where the goal template scored best. Where the goal is
 //! not in view that heading is arbitrary, and often a wall a few centimetres away: failed
-//! episodes averaged 28.5 blocked forward steps (MODEL_CARD "Session 12"). A close wall
+//! episodes of the scan averaged 28.5 blocked forward steps. A close wall
 //! looks different from an open corridor in coarse image statistics (no floor or ceiling
 //! band, one texture top to bottom, larger texels), so a linear model on them predicts the
 //! free distance ahead: `free = exp(w . f + b)` metres, clamped to
@@ -12,7 +12,7 @@
 //! the centre columns [`BAND`] (the robot's path), the mean R, G, B and the mean absolute
 //! horizontal and vertical luma step: [`FEATURES`] values in 0..=1. `w` and `b` are fitted
 //! by ridge regression on renders of non-test scenes, labelled by marching the agent's
-//! disk through the scene's map (`kprl-train open-space`, MODEL_CARD "Session 13"), and
+//! disk through the scene's map (`kprl-train open-space`, `runtime/data/README.md`), and
 //! embedded from `runtime/data/open_space.bin`. The luma steps are per pixel, so the model
 //! holds for frames of the size it was fitted on (the extractor's 160 x 120).
 //!

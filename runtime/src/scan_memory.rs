@@ -2,14 +2,13 @@
 //! the goal template scored best while it turned.
 //!
 //! A scan (turn a full circle, go back to the best-looking heading, advance) needs state
-//! across ~40 steps, and the recurrent networks trained so far did not learn to keep it
-//! (MODEL_CARD "Session 9"). This memory keeps it outside the network, from facts the
+//! across ~40 steps, and the recurrent networks trained so far did not learn to keep it. This memory keeps it outside the network, from facts the
 //! runtime has anyway: the commands it sent (odometry by dead reckoning, not a sensor) and
 //! the template search of every view. A policy reads it through
 //! [`crate::policy::PolicyInput::memory`]; a network through its `template` input, whose
 //! row is then [`crate::template::TemplateMatch::row`] followed by [`ScanMemory::row`].
 //!
-//! With an [`OpenGate`] (session 13) the memory also reads each view's estimated free
+//! With an [`OpenGate`] the memory also reads each view's estimated free
 //! distance ahead ([`crate::open_space`]): the heading it remembers as best is the best
 //! open one, and an advance ends at a wall or goes on while the way looks right.
 //!
@@ -24,8 +23,8 @@ pub const MEMORY_ROW: usize = 6;
 /// Where the scan may head and how far an advance goes, from the free distance the view
 /// shows ahead ([`crate::open_space`]; `control.scan_open_min_m`, `scan_stop_min_m`,
 /// `scan_extend_to`).
-/// Zero turns a rule off; `OpenGate::default()` is all off (every policy file before
-/// session 13; the config's defaults are on).
+/// Zero turns a rule off; `OpenGate::default()` is all off (a policy file without
+/// `kprl.scan_gate`; the config's defaults are on).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct OpenGate {
@@ -259,7 +258,7 @@ impl ScanMemory {
     /// / half a circle, best score, advancing (0 or 1)]`. The decisions a scan makes are
     /// thresholds on these, so they come as flags and signs, one unit apart: a network
     /// given only the fine-grained count (steps of 1/15) did not learn to tell "facing
-    /// the best heading" from "one turn off" (MODEL_CARD "Session 10").
+    /// the best heading" from "one turn off".
     pub fn row(&self) -> [f32; MEMORY_ROW] {
         let circle = Self::CIRCLE_TURNS as f32;
         let to_best = self.turns_to_best();

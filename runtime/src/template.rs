@@ -1,7 +1,7 @@
 //! Goal template search: where in the current view, and at what scale, does the goal image
 //! appear?
 //!
-//! Keypoint matching finds the goal only within ~1.5 m (README "Why (session 7)"): from
+//! Keypoint matching finds the goal only within ~1.5 m of it in these scenes ([`docs/matching.md`](../../docs/matching.md)): from
 //! farther away the goal's surfaces are 2-4x smaller and their texture is gone. What
 //! survives the distance is the coarse colour layout. So the goal image is reduced to a tiny
 //! colour image ([`TINY_W`] x [`TINY_H`] cells, zero-mean, unit-norm), and every step it is
@@ -30,11 +30,11 @@ const STRIDE: f32 = 1.0 / 8.0;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TemplateScore {
-    /// A learned metric (session 12): `1 - |L (window - goal)|^2 / d_ref`, with `L`
+    /// A learned metric: `1 - |L (window - goal)|^2 / d_ref`, with `L`
     /// ([`METRIC_DIM`] x [`TINY_LEN`]) and `d_ref` (the median distance of non-matching
     /// pairs, so those score about 0 and a perfect match 1) fitted on renders of
     /// non-test scenes, positives being the window the goal view's visible surfaces project
-    /// into (`kprl-train template-metric`, MODEL_CARD "Session 12"). Clamped to -1..=1.
+    /// into (`kprl-train template-metric`, `runtime/data/README.md`). Clamped to -1..=1.
     #[default]
     Learned,
     /// Plain normalised cross-correlation (sessions 7-11), for comparisons.

@@ -44,7 +44,7 @@ pub struct Episode {
 impl Episode {
     /// The start lies in the half-plane the goal camera faces: the robot begins between
     /// the goal and what the goal image shows, so driving towards what it recognises
-    /// leads away from the goal. Session 14 found these starts the harder ones.
+    /// leads away from the goal. These starts are the harder ones for a scan that drives at what it recognises.
     pub fn starts_in_front_of_goal(&self) -> bool {
         let (dx, dy) = (self.start.x - self.goal.x, self.start.y - self.goal.y);
         dx * self.goal.yaw.cos() + dy * self.goal.yaw.sin() > 0.0

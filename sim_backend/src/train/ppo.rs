@@ -65,7 +65,7 @@ pub struct TrainConfig {
     pub bc_vf_coef: Option<f32>,
     /// Weight of the imitation cross-entropy (to the teacher's label on the network's own
     /// states) kept in the PPO loss after the warm-up; 0 = pure PPO. PPO alone erodes what
-    /// the warm-up taught (session 6's privileged check: 0.6 -> 0.28 training success).
+    /// the warm-up taught (on the privileged check, `kprl-train --privileged-goal`, training success fell from 0.6 to 0.28 without it).
     #[serde(default)]
     pub ppo_bc_coef: f32,
     pub ent_coef: f32,
