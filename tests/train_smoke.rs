@@ -106,7 +106,7 @@ fn imitation_then_ppo_learns_checkpoints_resume_and_export() {
     eprintln!("value loss per update: {vl:.4?}");
     // The critic must learn the returns: its loss falls several-fold from the first update.
     // (The imitation loss is only checked for sanity: within this budget it does not fall
-    // measurably — the same slow imitation the full run shows, see the model card.)
+    // measurably, as in full runs.)
     assert!(bc.iter().all(|l| l.is_finite() && *l > 0.0), "{bc:?}");
     let late = vl[vl.len() - 4..].iter().sum::<f64>() / 4.0;
     assert!(

@@ -37,7 +37,7 @@ pub enum TemplateScore {
     /// into (`kprl-train template-metric`, `runtime/data/README.md`). Clamped to -1..=1.
     #[default]
     Learned,
-    /// Plain normalised cross-correlation (sessions 7-11), for comparisons.
+    /// Plain normalised cross-correlation, for comparisons (and policy files trained on it).
     Ncc,
 }
 
