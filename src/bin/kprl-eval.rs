@@ -375,9 +375,10 @@ fn run_table(cli: TableArgs) -> Result<()> {
                 reward,
             )
             .with_context(|| format!("evaluating {name}"))?;
+            // The row's own rule: a self-stop row's thresholds follow its policy's matcher.
             eprintln!(
                 "kprl-eval: {name} ({}): SR {:.3} SPL {:.3} on {} episodes in {:.0} s",
-                arrival.describe(),
+                r.spec.arrival.describe(),
                 r.success_rate,
                 r.spl,
                 r.episodes.len(),
