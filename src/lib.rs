@@ -15,7 +15,6 @@ pub mod robot_io;
 pub mod rt;
 pub mod summary;
 pub mod trace;
-pub mod train_plot;
 pub mod via_can;
 pub mod wiring;
 pub mod xfeat_files;

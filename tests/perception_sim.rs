@@ -967,7 +967,7 @@ fn colour_histogram_joins_the_global_descriptor() {
     assert!((joined - mean).abs() < 1e-4, "{joined} vs {mean}");
 
     // Near against far, around goals of 4 held-out scenes.
-    use sim_backend::train::arrival::{collect, ArrivalSample};
+    use train::arrival::{collect, ArrivalSample};
     let scenes: Vec<std::sync::Arc<Scene>> = TEST_SCENE_SEEDS[..4]
         .iter()
         .map(|&s| std::sync::Arc::new(Scene::generate(s)))

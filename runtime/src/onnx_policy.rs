@@ -1,6 +1,6 @@
 //! The ONNX policy (the trained KeypointRL step function), run by tract.
 //!
-//! The trainer (`sim_backend::train`) writes its weights as safetensors; `models` turns them
+//! The trainer (the `train` crate) writes its weights as safetensors; `models` turns them
 //! into an ONNX *step function* that meets [`contract`]: this step's features and the
 //! recurrent state in, the action logits, the value and the next state out. The runtime
 //! keeps the state between steps and zeroes it at every episode start.

@@ -1,5 +1,5 @@
 //! The KeypointRL network's architecture: sizes, the fusion variant and the names of its
-//! weights. Shared by the trainer (`sim_backend::train`, which defines the forward pass in
+//! weights. Shared by the trainer (the `train` crate, which defines the forward pass in
 //! the autodiff framework) and the exporter (`models::policy`, which writes the same forward
 //! pass as an ONNX step function), so both agree on every tensor without depending on each
 //! other.

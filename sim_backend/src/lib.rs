@@ -14,7 +14,6 @@ pub mod render;
 pub mod rng;
 pub mod scene;
 pub mod texture;
-pub mod train;
 
 pub use backend::{SimBackend, SimCamera, SimConfig, SimDriveBase};
 pub use episode::{Episode, EpisodeOutcome, EpisodeSet, MAX_STEPS};

@@ -19,9 +19,9 @@ use runtime::policy::{Policy, PolicyInput, PolicyOutput};
 use runtime::scan_memory::ScanMemory;
 use runtime::template::{GoalTemplate, TemplateMatch};
 
-use crate::episode::sample_episode_within;
-use crate::rng::{mix_seed, Rng};
-use crate::{Scene, SimBackend, SimConfig};
+use sim_backend::episode::sample_episode_within;
+use sim_backend::rng::{mix_seed, Rng};
+use sim_backend::{Scene, SimBackend, SimConfig};
 
 /// Which reward the environment pays.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -112,7 +112,10 @@ pub struct EnvConfig {
 }
 
 fn task_start_range() -> [f64; 2] {
-    [crate::episode::START_MIN_M, crate::episode::START_MAX_M]
+    [
+        sim_backend::episode::START_MIN_M,
+        sim_backend::episode::START_MAX_M,
+    ]
 }
 
 fn ratio_0_8() -> MatchRule {
@@ -458,19 +461,19 @@ impl Obs {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::motion::Pose;
+    use sim_backend::motion::Pose;
 
     /// At the goal pose the row says "here, aligned"; with the robot facing the goal from
     /// 2 m behind it, "0.4 ahead (2 m / 5), nothing to the side, same heading".
     #[test]
     fn privileged_row_is_the_goal_in_the_robot_frame() {
-        let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
+        let scene = Arc::new(Scene::generate(sim_backend::TRAIN_SCENE_SEEDS[0]));
         let sim = SimBackend::from_shared_scene(scene.clone(), SimConfig::default());
         let mut rng = Rng::new(5);
         // The first episode whose goal has free floor 2 m behind it.
         let (ep, behind) = (1..200)
             .find_map(|id| {
-                let ep = crate::episode::sample_episode(&scene, &mut rng, id)?;
+                let ep = sim_backend::episode::sample_episode(&scene, &mut rng, id)?;
                 let g = ep.goal;
                 let behind = Pose::new(g.x - 2.0 * g.yaw.cos(), g.y - 2.0 * g.yaw.sin(), g.yaw);
                 sim.set_episode(&ep).ok()?;
@@ -522,7 +525,7 @@ mod tests {
     #[test]
     fn scan_template_teacher_labels_what_the_scan_would_do() {
         use runtime::placeholder::PatchExtractor;
-        let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
+        let scene = Arc::new(Scene::generate(sim_backend::TRAIN_SCENE_SEEDS[0]));
         let ex = PatchExtractor::new(160, 120);
         let gdim = ex.global_dim();
         // The placeholder extractor matches only a handful of keypoints: with the cosine
@@ -584,7 +587,7 @@ mod tests {
         use runtime::placeholder::PatchExtractor;
         use runtime::scan_memory::MEMORY_ROW;
         use runtime::template::TEMPLATE_ROW;
-        let scene = Arc::new(Scene::generate(crate::TRAIN_SCENE_SEEDS[0]));
+        let scene = Arc::new(Scene::generate(sim_backend::TRAIN_SCENE_SEEDS[0]));
         let ex = PatchExtractor::new(160, 120);
         let gdim = ex.global_dim();
         let cfg = teacher_env(90, Teacher::ScanMemory, true);

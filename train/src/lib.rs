@@ -10,6 +10,7 @@ pub mod arrival;
 pub mod env;
 pub mod net;
 pub mod open_space;
+pub mod plot;
 pub mod ppo;
 pub mod probe;
 pub mod template_metric;

@@ -14,8 +14,8 @@ use runtime::policy_arch::PolicyArch;
 
 use super::env::{EnvConfig, Finished, Obs, Worker};
 use super::net::{CResult, Net, SeqInput};
-use crate::rng::{mix_seed, Rng};
-use crate::Scene;
+use sim_backend::rng::{mix_seed, Rng};
+use sim_backend::Scene;
 
 /// Every knob of a training run (saved beside the checkpoints).
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -251,7 +251,7 @@ pub struct Rows {
     glob: Vec<f32>,
     w: Vec<f32>,
     keep: Vec<f32>,
-    /// The teacher's action index per row ([`crate::train::env::EnvConfig::teacher`]).
+    /// The teacher's action index per row ([`crate::env::EnvConfig::teacher`]).
     pub expert: Vec<u32>,
 }
 

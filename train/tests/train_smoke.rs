@@ -11,9 +11,9 @@ use runtime::onnx_policy::OnnxPolicy;
 use runtime::perception::Extractor;
 use runtime::placeholder::PatchExtractor;
 use runtime::policy_arch::{Fusion, PolicyArch};
-use sim_backend::train::ppo::ExtractorFactory;
-use sim_backend::train::{EnvConfig, RewardKind, Teacher, TrainConfig, Trainer};
 use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
+use train::ppo::ExtractorFactory;
+use train::{EnvConfig, RewardKind, Teacher, TrainConfig, Trainer};
 
 fn factory() -> ExtractorFactory {
     Arc::new(|| Ok(Box::new(PatchExtractor::new(160, 120)) as Box<dyn Extractor + Send>))
@@ -340,7 +340,7 @@ fn training_is_deterministic_given_the_seed() {
 /// rows well below the label prior, and the held-out report is consistent.
 #[test]
 fn imitation_probe_fits_expert_rollouts() {
-    use sim_backend::train::probe::{imitation_probe, ProbeConfig};
+    use train::probe::{imitation_probe, ProbeConfig};
     let cfg = config(4096, 0);
     let (n_envs, t_len) = (cfg.n_envs(), cfg.rollout);
     let mut t = Trainer::new(cfg.clone(), scenes(), factory(), None).unwrap();

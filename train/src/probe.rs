@@ -17,7 +17,7 @@ use runtime::policy_arch::PolicyArch;
 
 use super::net::{CResult, Net};
 use super::ppo::{Adam, Rows};
-use crate::rng::{mix_seed, Rng};
+use sim_backend::rng::{mix_seed, Rng};
 
 /// Supervised-training knobs of the probe.
 #[derive(Clone, Copy, Debug, serde::Serialize)]

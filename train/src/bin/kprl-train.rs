@@ -22,9 +22,9 @@ use runtime::features::{MatchRule, RewardConfig};
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
 use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
-use sim_backend::train::ppo::ExtractorFactory;
-use sim_backend::train::{EnvConfig, RewardKind, Teacher, TrainConfig, Trainer, UpdateStats};
 use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
+use train::ppo::ExtractorFactory;
+use train::{EnvConfig, RewardKind, Teacher, TrainConfig, Trainer, UpdateStats};
 
 #[derive(Parser)]
 #[command(
@@ -433,7 +433,7 @@ fn try_main() -> Result<()> {
     std::env::set_var("RAYON_NUM_THREADS", "1");
     let cli = Cli::parse();
     match cli.cmd {
-        Some(Cmd::Plot { csv, out }) => kprl::train_plot::plot_success(&csv, &out),
+        Some(Cmd::Plot { csv, out }) => train::plot::plot_success(&csv, &out),
         Some(Cmd::Export { dir }) => export(&dir),
         Some(Cmd::Probe(p)) => probe(p),
         Some(Cmd::Arrival(a)) => arrival(a),
@@ -602,7 +602,7 @@ fn fusion_of(v: Variant) -> Fusion {
 }
 
 fn template_metric(a: TemplateMetricArgs) -> Result<()> {
-    use sim_backend::train::template_metric::{collect, fit, validate};
+    use train::template_metric::{collect, fit, validate};
     if a.episodes_per_scene == 0 || !(a.ridge.is_finite() && a.ridge > 0.0) {
         bail!("--episodes-per-scene must be >= 1 and --ridge > 0");
     }
@@ -674,7 +674,7 @@ fn runtime_gate() -> runtime::scan_memory::OpenGate {
 }
 
 fn open_space(a: OpenSpaceArgs) -> Result<()> {
-    use sim_backend::train::open_space::{collect, fit, quality};
+    use train::open_space::{collect, fit, quality};
     if a.episodes_per_scene == 0 || !(a.ridge.is_finite() && a.ridge >= 0.0) {
         bail!("--episodes-per-scene must be >= 1 and --ridge >= 0");
     }
@@ -682,7 +682,7 @@ fn open_space(a: OpenSpaceArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let views = collect(&fit_seeds, a.episodes_per_scene, a.seed)?;
     let model = fit(&views, a.ridge).map_err(anyhow::Error::msg)?;
-    let show = |what: &str, q: sim_backend::train::open_space::OpenQuality| {
+    let show = |what: &str, q: train::open_space::OpenQuality| {
         println!(
             "{what}: {} views, corr(ln estimate, ln free) {:.3}, AUC(free >= {} m) {:.3}; the heading estimated freest is open in {:.3} of positions (a random heading: {:.3})",
             q.views, q.log_corr, a.open_m, q.auc, q.top_heading_open, q.open_rate
@@ -714,7 +714,7 @@ fn open_space(a: OpenSpaceArgs) -> Result<()> {
 }
 
 fn arrival(a: ArrivalArgs) -> Result<()> {
-    use sim_backend::train::arrival::{collect, fit, quality};
+    use train::arrival::{collect, fit, quality};
     if a.goals_per_scene == 0 || a.views_per_goal < 2 || !(0.0..1.0).contains(&a.max_fpr) {
         bail!("--goals-per-scene must be >= 1, --views-per-goal >= 2 and --max-fpr in [0, 1)");
     }
@@ -751,7 +751,7 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
     let fitted = quality(&samples, |s| {
         model.probability(s.n_match as usize, s.cos_dist) >= model.p_min
     });
-    let count_min = sim_backend::train::arrival::fit_count(&samples, a.max_fpr);
+    let count_min = train::arrival::fit_count(&samples, a.max_fpr);
     let count = quality(&samples, |s| s.n_match as usize >= count_min);
     eprintln!(
         "kprl-train arrival: {} views ({} successes) through {} in {:.0} s",
@@ -771,7 +771,7 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
     println!(
         "\ngoal signal by distance and heading error ({} keypoints per image):\n{}\n",
         a.ex.keypoints,
-        sim_backend::train::arrival::signal_by_distance(&samples)
+        train::arrival::signal_by_distance(&samples)
     );
     println!(
         "[control]\narrival = \"logistic\"\narrival_logistic = {{ bias = {}, w_match = {}, w_cos = {}, match_scale = {}, p_min = {} }}\n# or arrival = \"match-count\" with\narrival_min_matches = {count_min}",
@@ -799,7 +799,7 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
 }
 
 fn probe(p: ProbeArgs) -> Result<()> {
-    use sim_backend::train::probe::{imitation_probe, ProbeConfig};
+    use train::probe::{imitation_probe, ProbeConfig};
     if p.chunks == 0 || p.val_chunks == 0 || p.epochs == 0 || p.batch_envs == 0 {
         bail!("--chunks, --val-chunks, --epochs and --batch-envs must be at least 1");
     }
@@ -1025,7 +1025,7 @@ fn train(a: TrainArgs) -> Result<()> {
     } else {
         export(&a.out)?;
     }
-    kprl::train_plot::plot_success(&[csv_path], &a.out.join("training_curve.png"))?;
+    train::plot::plot_success(&[csv_path], &a.out.join("training_curve.png"))?;
     Ok(())
 }
 
@@ -1036,7 +1036,7 @@ fn export(dir: &Path) -> Result<()> {
     let cfg: TrainConfig =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
     let st = dir.join("train_state.json");
-    let state: sim_backend::train::ppo::TrainState = serde_json::from_str(
+    let state: train::ppo::TrainState = serde_json::from_str(
         &std::fs::read_to_string(&st).with_context(|| format!("reading {}", st.display()))?,
     )?;
     let training = format!(

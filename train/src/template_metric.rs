@@ -5,7 +5,7 @@
 //!
 //! Pairs come from episodes sampled in non-test scenes. The goal view and the start position
 //! at 36 headings are rendered with depth. Where a heading sees at least
-//! [`POSITIVE_COVISIBILITY`] of the goal view ([`crate::render::Pinhole::covisible`]'s
+//! [`POSITIVE_COVISIBILITY`] of the goal view ([`sim_backend::render::Pinhole::covisible`]'s
 //! test), the window
 //! that best overlaps the box the visible goal points project into is a positive; where it
 //! sees less than [`NEGATIVE_COVISIBILITY`], a few random windows are negatives. With
@@ -18,11 +18,11 @@ use nalgebra::{DMatrix, SymmetricEigen};
 use runtime::msg::Frame;
 use runtime::template::{GoalTemplate, TemplateScore, METRIC_DIM, TINY_LEN};
 
-use crate::episode::sample_episodes_in_scene;
-use crate::motion::Pose;
-use crate::render::Renderer;
-use crate::rng::Rng;
-use crate::scene::Scene;
+use sim_backend::episode::sample_episodes_in_scene;
+use sim_backend::motion::Pose;
+use sim_backend::render::Renderer;
+use sim_backend::rng::Rng;
+use sim_backend::scene::Scene;
 
 /// Share of the goal view a heading must see to give a positive.
 pub const POSITIVE_COVISIBILITY: f64 = 0.3;
@@ -59,7 +59,7 @@ fn render_starts(
     episodes_per_scene: usize,
     seed: u64,
     mut visit: impl FnMut([f32; TINY_LEN], f64, Vec<([f32; TINY_LEN], f32)>),
-) -> Result<usize, crate::SimError> {
+) -> Result<usize, sim_backend::SimError> {
     let renderer = Renderer::new(W as u32, H as u32);
     let cam = renderer.pinhole();
     let mut frame = Frame::new(W as u32, H as u32);
@@ -94,7 +94,7 @@ pub fn collect(
     seeds: &[u64],
     episodes_per_scene: usize,
     seed: u64,
-) -> Result<MetricPairs, crate::SimError> {
+) -> Result<MetricPairs, sim_backend::SimError> {
     let mut rng = Rng::new(seed);
     let mut pairs = MetricPairs::default();
     let diff = |w: &[f32; TINY_LEN], g: &[f32; TINY_LEN]| -> [f32; TINY_LEN] {
@@ -210,7 +210,7 @@ pub fn validate(
     episodes_per_scene: usize,
     seed: u64,
     metric: &FittedMetric,
-) -> Result<(Recognition, Recognition), crate::SimError> {
+) -> Result<(Recognition, Recognition), sim_backend::SimError> {
     let mut starts: Vec<StartViews> = Vec::new();
     render_starts(seeds, episodes_per_scene, seed, |goal, cv, windows| {
         if starts.last().is_none_or(|s| s.views.len() == HEADINGS) {

@@ -3,7 +3,7 @@
 //!
 //! Views come from episodes sampled in non-test scenes: the start and the goal position at
 //! [`HEADINGS`] headings each. The label is how far the agent's disk
-//! ([`crate::scene::AGENT_RADIUS`]) can move straight ahead through the scene's map before
+//! ([`sim_backend::scene::AGENT_RADIUS`]) can move straight ahead through the scene's map before
 //! it touches a wall or a box, marched in [`MARCH_M`] steps up to
 //! [`runtime::open_space::MAX_FREE_M`]: exactly what a forward step's collision test
 //! sees. Closed form, deterministic given the seed.
@@ -12,10 +12,10 @@ use nalgebra::{DMatrix, DVector};
 use runtime::msg::Frame;
 use runtime::open_space::{features, OpenSpace, FEATURES, MAX_FREE_M, MIN_FREE_M};
 
-use crate::episode::sample_episodes_in_scene;
-use crate::motion::Pose;
-use crate::render::Renderer;
-use crate::scene::{Scene, AGENT_RADIUS};
+use sim_backend::episode::sample_episodes_in_scene;
+use sim_backend::motion::Pose;
+use sim_backend::render::Renderer;
+use sim_backend::scene::{Scene, AGENT_RADIUS};
 
 /// Headings rendered per position (10 degrees apart).
 pub const HEADINGS: usize = 36;
@@ -53,7 +53,7 @@ pub fn collect(
     seeds: &[u64],
     episodes_per_scene: usize,
     seed: u64,
-) -> Result<Views, crate::SimError> {
+) -> Result<Views, sim_backend::SimError> {
     let renderer = Renderer::new(W, H);
     let mut frame = Frame::new(W, H);
     let mut views = Views::default();
@@ -208,7 +208,7 @@ mod tests {
     /// too few views are refused.
     #[test]
     fn ridge_fit_recovers_a_linear_log_distance() {
-        let mut rng = crate::rng::Rng::new(5);
+        let mut rng = sim_backend::rng::Rng::new(5);
         let mut views = Views::default();
         for _ in 0..4 * FEATURES + 100 {
             let f: [f32; FEATURES] = std::array::from_fn(|_| rng.range_f64(0.0, 1.0) as f32);

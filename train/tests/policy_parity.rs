@@ -1,6 +1,6 @@
 //! The exported ONNX policy computes what the trainer's network computes.
 //!
-//! A network with random weights (candle, `sim_backend::train::Net`) is saved as
+//! A network with random weights (candle, `train::Net`) is saved as
 //! safetensors, exported by `models::policy` and run step by step by the runtime's
 //! `OnnxPolicy` (tract) on random inputs with an episode reset in the middle; the trainer's
 //! forward runs the same steps both one at a time and as one BPTT sequence (the path PPO
@@ -17,8 +17,8 @@ use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
 use runtime::scan_memory::ScanMemory;
 use runtime::template::{TemplateMatch, TEMPLATE_ROW};
 use sim_backend::rng::Rng;
-use sim_backend::train::{Net, SeqInput};
 use std::path::PathBuf;
+use train::{Net, SeqInput};
 
 const G: usize = 64;
 const STEPS: usize = 24;

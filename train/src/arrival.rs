@@ -20,10 +20,10 @@ use runtime::features::{
 use runtime::msg::Frame;
 use runtime::perception::Extractor;
 
-use crate::episode::{is_success, sample_episode};
-use crate::motion::{wrap_angle, Pose};
-use crate::rng::{mix_seed, Rng};
-use crate::{Scene, SimBackend, SimConfig};
+use sim_backend::episode::{is_success, sample_episode};
+use sim_backend::motion::{wrap_angle, Pose};
+use sim_backend::rng::{mix_seed, Rng};
+use sim_backend::{Scene, SimBackend, SimConfig};
 
 /// One labelled view.
 #[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
@@ -390,7 +390,7 @@ mod tests {
     #[test]
     fn collected_views_are_labelled_by_the_success_test_and_reproducible() {
         use runtime::placeholder::PatchExtractor;
-        let scenes: Vec<Arc<Scene>> = crate::TRAIN_SCENE_SEEDS[..2]
+        let scenes: Vec<Arc<Scene>> = sim_backend::TRAIN_SCENE_SEEDS[..2]
             .iter()
             .map(|&s| Arc::new(Scene::generate(s)))
             .collect();
@@ -411,8 +411,8 @@ mod tests {
         let a = run();
         assert_eq!(a.len(), 2 * 4 * 10);
         for s in &a {
-            let want = (s.geodesic_m as f64) < crate::episode::SUCCESS_DISTANCE_M
-                && (s.yaw_err_deg as f64) < crate::episode::SUCCESS_YAW_DEG;
+            let want = (s.geodesic_m as f64) < sim_backend::episode::SUCCESS_DISTANCE_M
+                && (s.yaw_err_deg as f64) < sim_backend::episode::SUCCESS_YAW_DEG;
             assert_eq!(s.success, want, "{s:?}");
             assert!(s.geodesic_m.is_finite() && s.cos_dist.is_finite());
         }

@@ -1,6 +1,6 @@
 //! The KeypointRL network in candle (training side). The architecture and weight names are
 //! `runtime::policy_arch`; `models::policy` writes the same forward pass as ONNX, and
-//! `tests/policy_parity.rs` checks the two agree.
+//! `train/tests/policy_parity.rs` checks the two agree.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor, Var, D};
 use runtime::features::MATCH_FEATURE_DIM;
 use runtime::policy_arch::{names, GlobalInput, PolicyArch};
 
-use crate::rng::Rng;
+use sim_backend::rng::Rng;
 
 pub type CResult<T> = candle_core::Result<T>;
 
