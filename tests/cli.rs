@@ -8,21 +8,9 @@ use support::{kprl_command, kprl_run};
 
 mod support;
 
-/// Skips with a message, or fails under `KPRL_REQUIRE_XFEAT=1` (CI).
-fn skip_xfeat(why: &str) {
-    if std::env::var("KPRL_REQUIRE_XFEAT").as_deref() == Ok("1") {
-        panic!("KPRL_REQUIRE_XFEAT=1 but {why}");
-    }
-    eprintln!("SKIPPED: {why}");
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
+#[path = "support/cli_output.rs"]
+mod cli_output;
+use cli_output::{skip_xfeat, stderr, stdout};
 
 fn write_config(name: &str, text: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("kprl-cli-test-{}", std::process::id()));

@@ -1,7 +1,8 @@
 #!/bin/sh
 # The measurements of docs/latency.md in one sitting, in its order (run from the repository
 # root with nothing else running; about 10 minutes on 2 cores after the build). Each step's
-# output goes next to this script. The pinned loop runs (--cpu) were repeated by hand:
+# output goes next to this script. The committed outputs were made in two parts (see
+# docs/latency.md, "The sitting"); the extra pinned loop runs (pinned/) by hand:
 #   target/release/kprl-bench loop --steps 1000 --latency-ms 10 --rt-priority 50 --cpu K
 set -eux
 O=docs/latency

@@ -3,7 +3,7 @@
 # simulator's success check and with self-decided arrival, beside the hand-written teacher the
 # policy imitated and the classical PBVS baseline, all through the same loop, extractor and
 # defaults (no config file). Run from the repository root; writes table1.md (stdout),
-# table1.json (per episode) and table1.log next to this script. About 20 minutes on 2 cores.
+# table1.json (per episode) and table1.log next to this script. About 25 minutes on 2 cores.
 # KPRL_EVAL may point at an already built kprl-eval.
 set -eu
 D=docs/results

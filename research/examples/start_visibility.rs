@@ -129,7 +129,7 @@ fn main() -> anyhow::Result<()> {
             match_features(&obs, &goal, &code, RATIO, MAX_KEYPOINTS, &mut m);
             bn = bn.max(m.n_match());
             for &z in &zooms {
-                sim_backend::train::arrival::zoom_centre(&frame, z, &mut zoomed);
+                train::arrival::zoom_centre(&frame, z, &mut zoomed);
                 let mut zf = Features::boxed(w, h, d);
                 ex.extract(&zoomed, &mut zf)?;
                 match_features(&zf, &goal, &code, RATIO, MAX_KEYPOINTS, &mut m);

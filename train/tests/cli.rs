@@ -1,23 +1,11 @@
 //! The `kprl-train` command line: the render fits' split guard, snapshots that export, and
 //! the arrival fit's printed config.
 
-use std::process::{Command, Output};
+use std::process::Command;
 
-/// Skips with a message, or fails under `KPRL_REQUIRE_XFEAT=1` (CI).
-fn skip_xfeat(why: &str) {
-    if std::env::var("KPRL_REQUIRE_XFEAT").as_deref() == Ok("1") {
-        panic!("KPRL_REQUIRE_XFEAT=1 but {why}");
-    }
-    eprintln!("SKIPPED: {why}");
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
+#[path = "../../tests/support/cli_output.rs"]
+mod cli_output;
+use cli_output::{skip_xfeat, stderr, stdout};
 
 /// The render fits refuse to fit on a val-split scene (where scan rules are picked), naming
 /// the flag to lower, before rendering anything.
