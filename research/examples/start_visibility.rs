@@ -129,7 +129,7 @@ fn main() -> anyhow::Result<()> {
             match_features(&obs, &goal, &code, RATIO, MAX_KEYPOINTS, &mut m);
             bn = bn.max(m.n_match());
             for &z in &zooms {
-                train::arrival::zoom_centre(&frame, z, &mut zoomed);
+                zoom_centre(&frame, z, &mut zoomed);
                 let mut zf = Features::boxed(w, h, d);
                 ex.extract(&zoomed, &mut zf)?;
                 match_features(&zf, &goal, &code, RATIO, MAX_KEYPOINTS, &mut m);
@@ -233,4 +233,27 @@ fn main() -> anyhow::Result<()> {
         println!("wrote {p}");
     }
     Ok(())
+}
+
+/// `dst` = the centre `1/zoom` of `src` scaled up to the full frame (bilinear): what a camera
+/// `zoom` times nearer to a fronto-parallel scene would see. How far the matcher
+/// would reach if it searched at several scales.
+fn zoom_centre(src: &Frame, zoom: f32, dst: &mut Frame) {
+    let (w, h) = (src.width as usize, src.height as usize);
+    let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+    for y in 0..h {
+        for x in 0..w {
+            let sx = (cx + (x as f32 + 0.5 - cx) / zoom - 0.5).clamp(0.0, (w - 1) as f32);
+            let sy = (cy + (y as f32 + 0.5 - cy) / zoom - 0.5).clamp(0.0, (h - 1) as f32);
+            let (x0, y0) = (sx as usize, sy as usize);
+            let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+            let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+            for c in 0..3 {
+                let p = |xx: usize, yy: usize| src.rgb[(yy * w + xx) * 3 + c] as f32;
+                let top = p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx;
+                let bot = p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx;
+                dst.rgb[(y * w + x) * 3 + c] = (top * (1.0 - fy) + bot * fy + 0.5) as u8;
+            }
+        }
+    }
 }

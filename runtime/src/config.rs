@@ -180,7 +180,7 @@ pub struct ModelsConfig {
     pub keypoints: Option<i64>,
     /// Append the frame's 512-bin colour histogram to an ONNX extractor's global
     /// descriptor (`runtime::features::colour_histogram_into`). A policy runs with the
-    /// value it was trained with (`kprl-train --colour-histogram`, metadata
+    /// value it was trained with (a training recipe's `colour_histogram`, metadata
     /// `kprl.colour_histogram`).
     pub colour_histogram: bool,
 }

@@ -183,14 +183,14 @@ impl PolicyArch {
     pub fn check(&self) -> Result<(), String> {
         if !(self.descriptor_gain.is_finite() && self.descriptor_gain > 0.0) {
             return Err(format!(
-                "descriptor gain {} must be a positive number (kprl-train --descriptor-gain)",
+                "descriptor gain {} must be a positive number (a training recipe's descriptor_gain)",
                 self.descriptor_gain
             ));
         }
         if self.memory_input && !self.template_input {
             return Err(
                 "the scan memory input rides on the template input: set template_input \
-                 too (kprl-train --template-input --memory-input)"
+                 too (a training recipe's template_input and memory_input)"
                     .into(),
             );
         }

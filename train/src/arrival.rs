@@ -34,45 +34,10 @@ pub struct ArrivalSample {
     pub geodesic_m: f32,
     /// |yaw - goal yaw|, degrees.
     pub yaw_err_deg: f32,
-    /// Most matches against any zoomed goal view (`collect`'s `goal_zooms`; 0 without).
-    #[serde(default)]
-    pub n_match_zoomed: u32,
-    /// The zoom that gave `n_match_zoomed` (1 = none of them beat the plain goal view).
-    #[serde(default = "unit_zoom")]
-    pub best_zoom: f32,
-}
-
-fn unit_zoom() -> f32 {
-    1.0
-}
-
-/// `dst` = the centre `1/zoom` of `src` scaled up to the full frame (bilinear): what a camera
-/// `zoom` times nearer to a fronto-parallel scene would see. A research aid for the
-/// matcher's range (`kprl-train arrival --goal-zoom`), not used by the runtime.
-pub fn zoom_centre(src: &Frame, zoom: f32, dst: &mut Frame) {
-    let (w, h) = (src.width as usize, src.height as usize);
-    let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
-    for y in 0..h {
-        for x in 0..w {
-            let sx = (cx + (x as f32 + 0.5 - cx) / zoom - 0.5).clamp(0.0, (w - 1) as f32);
-            let sy = (cy + (y as f32 + 0.5 - cy) / zoom - 0.5).clamp(0.0, (h - 1) as f32);
-            let (x0, y0) = (sx as usize, sy as usize);
-            let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-            let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
-            for c in 0..3 {
-                let p = |xx: usize, yy: usize| src.rgb[(yy * w + xx) * 3 + c] as f32;
-                let top = p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx;
-                let bot = p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx;
-                dst.rgb[(y * w + x) * 3 + c] = (top * (1.0 - fy) + bot * fy + 0.5) as u8;
-            }
-        }
-    }
 }
 
 /// Renders and labels `goals_per_scene * views_per_goal` views per scene through
 /// `extractor` and the runtime's matcher (`rule`, at most `keypoints` matches). Deterministic given `seed`.
-// The sampling knobs and the matcher are independent inputs; a struct would only rename them.
-#[allow(clippy::too_many_arguments)]
 pub fn collect<E: Extractor + ?Sized>(
     extractor: &mut E,
     scenes: &[Arc<Scene>],
@@ -80,7 +45,6 @@ pub fn collect<E: Extractor + ?Sized>(
     views_per_goal: usize,
     rule: MatchRule,
     keypoints: usize,
-    goal_zooms: &[f32],
     seed: u64,
 ) -> Result<Vec<ArrivalSample>, String> {
     let (w, h) = extractor.input_size();
@@ -93,11 +57,6 @@ pub fn collect<E: Extractor + ?Sized>(
         ..SimConfig::default()
     };
     let mut frame = Frame::new(w, h);
-    let mut zoomed = Frame::new(w, h);
-    let mut zoomed_goals: Vec<Box<Features>> = goal_zooms
-        .iter()
-        .map(|_| Features::boxed(w, h, d))
-        .collect();
     let mut goal = Features::boxed(w, h, d);
     let mut obs = Features::boxed(w, h, d);
     let mut matches = MatchSet::default();
@@ -119,10 +78,6 @@ pub fn collect<E: Extractor + ?Sized>(
             extractor
                 .extract(&frame, &mut goal)
                 .map_err(|e| e.to_string())?;
-            for (&z, zg) in goal_zooms.iter().zip(zoomed_goals.iter_mut()) {
-                zoom_centre(&frame, z, &mut zoomed);
-                extractor.extract(&zoomed, zg).map_err(|e| e.to_string())?;
-            }
             let mut taken = 0;
             let mut tries = 0;
             while taken < views_per_goal && tries < views_per_goal * 20 {
@@ -144,17 +99,8 @@ pub fn collect<E: Extractor + ?Sized>(
                 extractor
                     .extract(&frame, &mut obs)
                     .map_err(|e| e.to_string())?;
-                let (mut n_zoomed, mut best_zoom) = (0u32, 1.0f32);
-                for (&z, zg) in goal_zooms.iter().zip(&zoomed_goals) {
-                    match_features(&obs, zg, &code, rule, keypoints, &mut matches);
-                    if matches.n_match() as u32 > n_zoomed {
-                        (n_zoomed, best_zoom) = (matches.n_match() as u32, z);
-                    }
-                }
                 match_features(&obs, &goal, &code, rule, keypoints, &mut matches);
                 out.push(ArrivalSample {
-                    n_match_zoomed: n_zoomed,
-                    best_zoom,
                     n_match: matches.n_match() as u32,
                     cos_dist: cosine_distance(&obs.global, &goal.global),
                     success: is_success(geo, yaw, ep.goal.yaw),
@@ -382,8 +328,6 @@ mod tests {
             success,
             geodesic_m: 0.0,
             yaw_err_deg: 0.0,
-            n_match_zoomed: 0,
-            best_zoom: 1.0,
         }
     }
 
@@ -403,7 +347,6 @@ mod tests {
                 10,
                 MatchRule::default(),
                 runtime::features::PAPER_KEYPOINTS,
-                &[],
                 9,
             )
             .unwrap()
@@ -432,8 +375,6 @@ mod tests {
             success: false,
             geodesic_m: geo,
             yaw_err_deg: yaw,
-            n_match_zoomed: 0,
-            best_zoom: 1.0,
         };
         let samples = [
             mk(10, 0.3, 0.2, 5.0),

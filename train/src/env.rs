@@ -83,7 +83,7 @@ pub struct EnvConfig {
     /// Learner sanity check, not deployable: the first match row is replaced by the true
     /// goal pose relative to the robot (see [`privileged_goal_row`]) and the other rows are
     /// masked out. Shows whether the trainer learns to navigate when the input carries
-    /// the goal's position (`kprl-train --privileged-goal`).
+    /// the goal's position (a recipe's `privileged_goal`).
     #[serde(default)]
     pub privileged_goal: bool,
     /// Append the goal template search's row ([`runtime::template`]) to `Obs::globals`

@@ -13,6 +13,7 @@ pub mod open_space;
 pub mod plot;
 pub mod ppo;
 pub mod probe;
+pub mod recipe;
 pub mod template_metric;
 
 pub use env::{EnvConfig, Obs, RewardKind, Teacher, Worker};

@@ -14,7 +14,7 @@ pub struct Curve {
 }
 
 /// Reads one curve. `spec` is a `train.csv`, or several joined by commas: the consecutive
-/// stages of one policy (a run, then runs started from it with `kprl-train --init-from`),
+/// stages of one policy (a run, then runs started from it with a recipe's `init_from`),
 /// drawn as one line with each stage's frames after the previous stage's last, labelled
 /// `first + second + ...`.
 pub fn read_curve(spec: &Path) -> Result<Curve> {

@@ -65,7 +65,7 @@ pub struct TrainConfig {
     pub bc_vf_coef: Option<f32>,
     /// Weight of the imitation cross-entropy (to the teacher's label on the network's own
     /// states) kept in the PPO loss after the warm-up; 0 = pure PPO. PPO alone erodes what
-    /// the warm-up taught (on the privileged check, `kprl-train --privileged-goal`, training success fell from 0.6 to 0.28 without it).
+    /// the warm-up taught (on the privileged check, a recipe's `privileged_goal`, training success fell from 0.6 to 0.28 without it).
     #[serde(default)]
     pub ppo_bc_coef: f32,
     pub ent_coef: f32,
@@ -362,7 +362,7 @@ fn load_initial_weights(net: &mut Net, arch: &PolicyArch, dir: &Path) -> Result<
     if theirs.arch != *arch {
         return Err(format!(
             "init_from: {} was trained with architecture {:?}, this run has {:?}: pass the \
-             same --variant and input flags as that run",
+             same variant and input keys as that run",
             dir.display(),
             theirs.arch,
             arch

@@ -227,7 +227,7 @@ fn imitation_without_value_loss_leaves_the_critic_alone() {
     );
 }
 
-/// `--template-input`: the environment appends the goal template row, the network trains on
+/// `template_input`: the environment appends the goal template row, the network trains on
 /// it, and the export takes it as the `template` input the runtime feeds. A network and an
 /// environment that disagree are refused.
 #[test]
@@ -379,7 +379,7 @@ fn imitation_probe_fits_expert_rollouts() {
 /// privileged row, not deployable) and the reward is Habitat's dense one. A learner check
 /// that can fail: a sign error in GAE or the clipped objective, or a sequence batch out of
 /// step with the rollout, keeps the success rate at the untrained policy's. On the full setup
-/// (`kprl-train --variant local-only --privileged-goal --reward dense --seed 1`, XFeat, 8
+/// (a recipe stage with `variant = "local-only"`, `privileged_goal = true`, `reward = "dense"`, `--seed 1`, XFeat, 8
 /// environments) training success was 0.16 at 10k frames, 0.62 at 41k and 0.93 at 101k.
 #[test]
 fn ppo_alone_learns_the_task_when_the_goal_pose_is_in_its_input() {

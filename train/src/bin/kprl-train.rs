@@ -2,14 +2,15 @@
 //! PPO, and exports it as the ONNX step function `kprl-run` loads.
 //!
 //! ```text
-//! kprl-train --variant keypointrl --frames 1000000 --out runs/keypointrl     # train
-//! kprl-train --out runs/keypointrl --resume                                  # continue
-//! kprl-train plot runs/keypointrl/train.csv --out fig3.png                   # Figure 3
+//! kprl-train --config models/policy/train.toml --out runs/shipped   # train the recipe's stages
+//! kprl-train --config models/policy/train.toml --out runs/shipped --resume   # continue
+//! kprl-train plot runs/shipped/STAGE/train.csv --out fig3.png       # Figure 3
 //! ```
 //!
 //! Every environment observes through the extractor the robot runs (XFeat ONNX by default,
 //! `models/generated/xfeat.onnx`, built on first use) and the runtime's matching; the
-//! reward is the paper's self-supervised one unless `--reward dense`.
+//! reward is the paper's self-supervised one unless a stage sets `reward = "dense"`.
+//! The recipe format is `train::recipe`'s.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -18,13 +19,14 @@ use std::sync::Arc;
 use anyhow::{bail, Context as _, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use runtime::features::{MatchRule, RewardConfig};
+use runtime::features::MatchRule;
 use runtime::onnx_extractor::{OnnxExtractor, OnnxExtractorConfig};
 use runtime::perception::Extractor;
-use runtime::policy_arch::{Fusion, GlobalInput, PolicyArch};
+use runtime::policy_arch::PolicyArch;
 use sim_backend::{Scene, TRAIN_SCENE_SEEDS};
 use train::ppo::ExtractorFactory;
-use train::{EnvConfig, RewardKind, Teacher, TrainConfig, Trainer, UpdateStats};
+use train::recipe::{MatchRuleKind, Recipe, Stage, Variant};
+use train::{Teacher, TrainConfig, Trainer, UpdateStats};
 
 #[derive(Parser)]
 #[command(
@@ -72,35 +74,6 @@ enum Cmd {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum Variant {
-    /// The paper's method: local + global with the situational fusion weight.
-    Keypointrl,
-    /// Global descriptor only (the NetVLAD baseline analogue).
-    GlobalOnly,
-    /// Keypoint branch only.
-    LocalOnly,
-    /// Fixed 0.5 fusion (ablation).
-    FixedFusion,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum GlobalInputArg {
-    /// [g_obs, g_goal] concatenated (the paper's Siamese input).
-    Concat,
-    /// g_obs plus the per-VLAD-cluster similarity of the two views and each view's cluster
-    /// occupancy (`runtime::policy_arch::GlobalInput::Similarity`).
-    Similarity,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum Reward {
-    /// w_match * delta n_match + 1[success] * r_success (the paper).
-    SelfSupervised,
-    /// Habitat's -0.01 + (d_prev - d_now) + 2.5 * 1[success] (uses the simulator's distance).
-    Dense,
-}
-
-#[derive(Clone, Copy, Debug, ValueEnum)]
 enum TeacherArg {
     /// The simulator's geodesic oracle (knows the map and the goal pose).
     Oracle,
@@ -124,126 +97,24 @@ impl TeacherArg {
 
 #[derive(clap::Args)]
 struct TrainArgs {
-    /// Output folder: checkpoints, train.csv, policy.onnx, policy_int8.onnx.
+    /// The training recipe: a TOML file of `[[stage]]` tables, run in order, each into
+    /// `--out/<name>/` (its keys: docs/training.md). `models/policy/train.toml` trains the
+    /// shipped policy.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Output folder: a folder per stage with its checkpoints, train.csv, policy.onnx and
+    /// policy_int8.onnx.
     #[arg(long, default_value = "runs/keypointrl")]
     out: PathBuf,
-    /// Continue from the checkpoint in --out (same config; the saved one is used).
+    /// Continue: finished stages are kept, the interrupted one resumes from its checkpoint
+    /// (its config must be the recipe's). Without --config, --out is one run's folder, which
+    /// resumes with its saved config.
     #[arg(long)]
     resume: bool,
-    #[arg(long, value_enum, default_value = "keypointrl")]
-    variant: Variant,
-    /// What the global branch sees.
-    #[arg(long, value_enum, default_value = "concat")]
-    global_input: GlobalInputArg,
-    /// VLAD clusters of the extractor's global descriptor (`kprl-models build-xfeat
-    /// --vlad-k`), the blocks of `--global-input similarity`.
-    #[arg(long, default_value_t = 32)]
-    global_clusters: usize,
-    /// The global branch also sees the goal template search (`runtime::template`: where,
-    /// and how small, the goal image's coarse colour layout appears in the view); the
-    /// exported file takes it as its `template` input.
-    #[arg(long)]
-    template_input: bool,
-    /// The template row is followed by the loop's scan memory (`runtime::scan_memory`: turns
-    /// sent since the last forward step, the best template heading among them, forward
-    /// steps since the last turn); needs --template-input.
-    #[arg(long, requires = "template_input")]
-    memory_input: bool,
-    /// The scan memory heads for the best template view among those estimated at least
-    /// this free ahead, metres (`control.scan_open_min_m`; `runtime::open_space`); 0 = off.
-    /// The exported file records it (`kprl.scan_gate`). The defaults of the three
-    /// `--scan-*` flags are the runtime's.
-    #[arg(long, default_value_t = runtime_gate().open_min_m)]
-    scan_open_min_m: f32,
-    /// The scan memory ends an advance when the view ahead is estimated less free than
-    /// this, metres (`control.scan_stop_min_m`); 0 = off.
-    #[arg(long, default_value_t = runtime_gate().stop_min_m)]
-    scan_stop_min_m: f32,
-    /// The scan memory lets an advance go on, up to this many forward steps, while the way
-    /// ahead is estimated open and the template scores as well as when it set out
-    /// (`control.scan_extend_to`); 0 = off.
-    #[arg(long, default_value_t = runtime_gate().extend_to)]
-    scan_extend_to: u32,
-    /// Factor on the global descriptors' input scale (sqrt(G) times this). Below 1 the
-    /// global FC fits the 2G descriptor entries more slowly than the template and memory
-    /// entries beside them.
-    #[arg(long, default_value_t = 1.0)]
-    descriptor_gain: f32,
-    /// Environment frames to train for.
-    #[arg(long, default_value_t = 1_000_000)]
-    frames: u64,
-    /// Frames of imitation warm-up (the --teacher's actions, DAgger-style mixing) before PPO; 0 = pure PPO.
-    #[arg(long, default_value_t = 0)]
-    bc_frames: u64,
-    /// Frames over which the warm-up's expert mixing decays from 1 to 0 (default: all of
-    /// --bc-frames); after it the network drives and still learns the expert's labels.
-    #[arg(long)]
-    bc_mix_frames: Option<u64>,
+    /// Seed of the first stage; stage i (counting from 0) trains with this + i, or + its
+    /// `seed_offset`.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Worker threads (each runs its own extractor).
-    #[arg(long, default_value_t = 2)]
-    workers: usize,
-    #[arg(long, default_value_t = 4)]
-    envs_per_worker: usize,
-    /// Steps per environment per update.
-    #[arg(long, default_value_t = 128)]
-    rollout: usize,
-    #[arg(long, default_value_t = 4)]
-    epochs: usize,
-    #[arg(long, default_value_t = 2)]
-    minibatches: usize,
-    #[arg(long, default_value_t = 2.5e-4)]
-    lr: f64,
-    #[arg(long, value_enum, default_value = "self-supervised")]
-    reward: Reward,
-    /// w_match of the self-supervised reward.
-    #[arg(long, default_value_t = 0.1)]
-    w_match: f32,
-    /// r_success of the self-supervised reward.
-    #[arg(long, default_value_t = 10.0)]
-    r_success: f32,
-    /// Episode step limit during training.
-    #[arg(long, default_value_t = 500)]
-    max_steps: u32,
-    /// Geodesic start distance of the training episodes, MIN,MAX metres (a curriculum
-    /// stage; the task's, and every evaluation's, is 1.5,5).
-    #[arg(long, value_delimiter = ',', default_values_t = [1.5, 5.0])]
-    start_distance: Vec<f64>,
-    #[arg(long, default_value_t = 0.01)]
-    ent_coef: f32,
-    #[command(flatten)]
-    ex: ExtractorArgs,
-    /// Value-loss weight during the imitation warm-up (default: the PPO weight 0.5); 0
-    /// trains the warm-up on the expert's labels alone.
-    #[arg(long)]
-    bc_value_coef: Option<f32>,
-    /// Keep the imitation loss (cross-entropy to the --teacher's label on the network's own
-    /// states, times this weight) in the PPO loss after the warm-up; 0: pure PPO.
-    #[arg(long, default_value_t = 0.0)]
-    ppo_bc_coef: f32,
-    /// Start from the weights of a finished run (a kprl-train --out folder) with the same
-    /// --variant and input flags; the optimiser, LR schedule and frame count start afresh,
-    /// so --frames counts this run's frames only. For a PPO fine-tune after imitation.
-    #[arg(long, value_name = "DIR")]
-    init_from: Option<PathBuf>,
-    /// Learner sanity check, not deployable: the network's first match row is the true goal
-    /// pose relative to the robot instead of a match (use with --variant local-only). No
-    /// ONNX file is exported.
-    #[arg(long)]
-    privileged_goal: bool,
-    /// Who labels the imitation loss (the warm-up and --ppo-bc-coef).
-    #[arg(long, value_enum, default_value = "oracle")]
-    teacher: TeacherArg,
-    /// Save a checkpoint every N updates.
-    #[arg(long, default_value_t = 5)]
-    checkpoint_every: u64,
-    /// Keep the policy every this many training frames, in
-    /// `--out/snapshots/frames-NNNNNNN/` (the policy, its config and state, without the
-    /// optimiser; `kprl-train export` takes it), so a checkpoint can be chosen on the val
-    /// episodes after the run; 0 = none.
-    #[arg(long, default_value_t = 100_000)]
-    snapshot_every: u64,
     /// No progress bar (log lines instead), e.g. when writing to a file.
     #[arg(long)]
     no_progress: bool,
@@ -275,19 +146,19 @@ struct ProbeArgs {
     #[command(flatten)]
     ex: ExtractorArgs,
     /// Learner sanity check: the first match row is the true relative goal pose (as
-    /// `kprl-train --privileged-goal`); use with --variant local-only.
+    /// a recipe's `privileged_goal`); use with --variant local-only.
     #[arg(long)]
     privileged_goal: bool,
     /// Whose actions are recorded and imitated.
     #[arg(long, value_enum, default_value = "oracle")]
     teacher: TeacherArg,
-    /// The networks also see the goal template search (as `kprl-train --template-input`).
+    /// The networks also see the goal template search (as a recipe's `template_input`).
     #[arg(long)]
     template_input: bool,
-    /// ... and the scan memory (as `kprl-train --memory-input`).
+    /// ... and the scan memory (as a recipe's `memory_input`).
     #[arg(long, requires = "template_input")]
     memory_input: bool,
-    /// As `kprl-train --descriptor-gain`.
+    /// As a recipe's `descriptor_gain`.
     #[arg(long, default_value_t = 1.0)]
     descriptor_gain: f32,
     /// Also write the reports as JSON here.
@@ -312,8 +183,8 @@ struct ExtractorArgs {
     keypoints: u16,
     /// The matcher, as the runtime's `control.match_rule`: mutual nearest neighbours with a
     /// cosine-similarity floor (XFeat's own rule) or with Lowe's ratio test.
-    #[arg(long, value_enum, default_value_t = MatchRuleArg::Cosine)]
-    match_rule: MatchRuleArg,
+    #[arg(long, value_enum, default_value_t = MatchRuleKind::Cosine)]
+    match_rule: MatchRuleKind,
     /// The rule's threshold (`control.match_min_cosine` or `control.match_ratio`; default
     /// 0.82 for cosine, 0.8 for ratio).
     #[arg(long)]
@@ -392,11 +263,6 @@ struct ArrivalArgs {
     match_scale: Option<u32>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Also match every view against the goal view's centre zoomed by this factor (> 1,
-    /// repeatable): how far the matcher would reach if it searched the goal at several
-    /// scales (a research measurement; the runtime matches the plain goal view).
-    #[arg(long)]
-    goal_zoom: Vec<f32>,
     #[command(flatten)]
     ex: ExtractorArgs,
     /// Also write the fitted model, its quality and every sample as JSON here.
@@ -450,72 +316,6 @@ fn extractor_path(extractor: &Option<PathBuf>) -> Result<PathBuf> {
     }
 }
 
-fn config_from_args(a: &TrainArgs, global_dim: usize) -> Result<TrainConfig> {
-    let fusion = fusion_of(a.variant);
-    Ok(TrainConfig {
-        arch: PolicyArch {
-            global_clusters: a.global_clusters,
-            descriptor_gain: a.descriptor_gain,
-            ..PolicyArch::new(global_dim, fusion)
-        }
-        .with_global_input(match a.global_input {
-            GlobalInputArg::Concat => GlobalInput::Concat,
-            GlobalInputArg::Similarity => GlobalInput::Similarity,
-        })
-        .with_template_input(a.template_input)
-        .with_memory_input(a.memory_input),
-        extractor_upsample: a.ex.extractor_upsample as usize,
-        keypoints: a.ex.keypoints as usize,
-        colour_histogram: a.ex.colour_histogram,
-        env: EnvConfig {
-            reward: match a.reward {
-                Reward::SelfSupervised => RewardKind::SelfSupervised,
-                Reward::Dense => RewardKind::Dense,
-            },
-            reward_cfg: RewardConfig {
-                w_match: a.w_match,
-                r_success: a.r_success,
-            },
-            max_steps: a.max_steps,
-            match_rule: a.ex.match_rule()?,
-            teacher_min_matches: a.ex.servo_min_matches()?,
-            keypoints: a.ex.keypoints as usize,
-            privileged_goal: a.privileged_goal,
-            template_input: a.template_input,
-            memory_input: a.memory_input,
-            teacher: a.teacher.teacher(),
-            scan_gate: runtime::scan_memory::OpenGate {
-                open_min_m: a.scan_open_min_m,
-                stop_min_m: a.scan_stop_min_m,
-                extend_to: a.scan_extend_to,
-            },
-            start_range_m: start_range(&a.start_distance)?,
-        },
-        seed: a.seed,
-        frames: a.frames,
-        bc_frames: a.bc_frames,
-        bc_mix_frames: a.bc_mix_frames,
-        workers: a.workers,
-        envs_per_worker: a.envs_per_worker,
-        rollout: a.rollout,
-        epochs: a.epochs,
-        minibatches: a.minibatches,
-        lr: a.lr,
-        lr_final: 0.0,
-        gamma: 0.99,
-        gae_lambda: 0.95,
-        clip: 0.2,
-        value_clip: 0.2,
-        vf_coef: 0.5,
-        bc_vf_coef: a.bc_value_coef,
-        ppo_bc_coef: a.ppo_bc_coef,
-        ent_coef: a.ent_coef,
-        init_from: a.init_from.clone(),
-        max_grad_norm: 0.5,
-        adam_eps: 1e-5,
-    })
-}
-
 /// The extractor file, its global descriptor size, the training scenes and a factory that
 /// loads one extractor per worker thread.
 fn environments(
@@ -554,18 +354,12 @@ fn environments(
     Ok((ex_path, global_dim, scenes, factory))
 }
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum MatchRuleArg {
-    Cosine,
-    Ratio,
-}
-
 impl ExtractorArgs {
     /// The matcher the flags name, checked.
     fn match_rule(&self) -> Result<MatchRule> {
         let (kind, default) = match self.match_rule {
-            MatchRuleArg::Cosine => ("cosine", runtime::features::DEFAULT_MIN_COSINE),
-            MatchRuleArg::Ratio => ("ratio", runtime::features::DEFAULT_RATIO),
+            MatchRuleKind::Cosine => ("cosine", runtime::features::DEFAULT_MIN_COSINE),
+            MatchRuleKind::Ratio => ("ratio", runtime::features::DEFAULT_RATIO),
         };
         let t = self.match_threshold.unwrap_or(default);
         if !(t > 0.0 && t <= 1.0) {
@@ -589,15 +383,6 @@ impl ExtractorArgs {
             self.keypoints,
             self.colour_histogram,
         )
-    }
-}
-
-fn fusion_of(v: Variant) -> Fusion {
-    match v {
-        Variant::Keypointrl => Fusion::Paper,
-        Variant::GlobalOnly => Fusion::GlobalOnly,
-        Variant::LocalOnly => Fusion::LocalOnly,
-        Variant::FixedFusion => Fusion::Fixed,
     }
 }
 
@@ -667,12 +452,6 @@ fn fit_scenes(extra: u64, validation: u64) -> Result<(Vec<u64>, Vec<u64>)> {
     Ok((fit_seeds, val_seeds))
 }
 
-/// The runtime's default scan rules: the `--scan-*` flags default to them, so a training run
-/// with no flags matches `kprl-run` with no config.
-fn runtime_gate() -> runtime::scan_memory::OpenGate {
-    runtime::control::LoopConfig::default().scan_gate
-}
-
 fn open_space(a: OpenSpaceArgs) -> Result<()> {
     use train::open_space::{collect, fit, quality};
     if a.episodes_per_scene == 0 || !(a.ridge.is_finite() && a.ridge >= 0.0) {
@@ -719,13 +498,6 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         bail!("--goals-per-scene must be >= 1, --views-per-goal >= 2 and --max-fpr in [0, 1)");
     }
     let rule = a.ex.match_rule()?;
-    if let Some(z) = a
-        .goal_zoom
-        .iter()
-        .find(|z| !(z.is_finite() && **z > 1.0 && **z <= 8.0))
-    {
-        bail!("--goal-zoom {z}: must be in (1, 8]");
-    }
     let (ex_path, _, scenes, factory) = a.ex.environments()?;
     let mut ex = factory().map_err(anyhow::Error::msg)?;
     let t0 = std::time::Instant::now();
@@ -736,7 +508,6 @@ fn arrival(a: ArrivalArgs) -> Result<()> {
         a.views_per_goal,
         rule,
         a.ex.keypoints as usize,
-        &a.goal_zoom,
         a.seed,
     )
     .map_err(anyhow::Error::msg)?;
@@ -805,8 +576,8 @@ fn probe(p: ProbeArgs) -> Result<()> {
     }
     let (ex_path, global_dim, scenes, factory) = p.ex.environments()?;
     // The default training settings (rollout 128, 8 environments), with this seed.
-    let args = Cli::parse_from(["kprl-train", "--seed", &p.seed.to_string()]).train;
-    let mut cfg = config_from_args(&args, global_dim)?;
+    // The default stage (rollout 128, 8 environments), with this seed.
+    let mut cfg = Stage::default().train_config(global_dim, p.seed, None);
     cfg.env.max_steps = p.max_steps;
     cfg.extractor_upsample = p.ex.extractor_upsample as usize;
     cfg.keypoints = p.ex.keypoints as usize;
@@ -858,7 +629,7 @@ fn probe(p: ProbeArgs) -> Result<()> {
         // The recorded rows carry the template (and memory) rows when the config asked.
         let arch = PolicyArch {
             descriptor_gain: p.descriptor_gain,
-            ..PolicyArch::new(global_dim, fusion_of(v))
+            ..PolicyArch::new(global_dim, v.fusion())
         }
         .with_template_input(cfg.arch.template_input)
         .with_memory_input(cfg.arch.memory_input);
@@ -898,38 +669,179 @@ fn probe(p: ProbeArgs) -> Result<()> {
     Ok(())
 }
 
+/// `kprl-train [--config FILE] --out DIR [--resume]`: runs the recipe's stages in order, or
+/// resumes one run folder.
 fn train(a: TrainArgs) -> Result<()> {
-    if a.workers == 0 || a.envs_per_worker == 0 || a.rollout == 0 {
-        bail!("--workers, --envs-per-worker and --rollout must be at least 1");
-    }
-    a.ex.match_rule()?;
-    if let Some(v) = a.bc_value_coef.filter(|v| !(v.is_finite() && *v >= 0.0)) {
-        bail!("--bc-value-coef {v} is out of range: allowed >= 0");
-    }
-    let (ex_path, global_dim, scenes, factory) = a.ex.environments()?;
-    let resume = a.resume && a.out.join("train_state.json").exists();
-    let cfg = if resume {
-        let p = a.out.join("train_config.json");
-        let text =
-            std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
-    } else {
-        if a.resume {
-            eprintln!(
-                "kprl-train: no checkpoint in {}; starting fresh",
-                a.out.display()
+    let Some(path) = &a.config else {
+        if a.resume && a.out.join("train_state.json").exists() {
+            let cfg = saved_config(&a.out)?;
+            // The saved config names the extractor's settings; the file is the default XFeat.
+            let defaults = Stage {
+                keypoints: cfg.keypoints as u16,
+                extractor_upsample: cfg.extractor_upsample as u8,
+                colour_histogram: cfg.colour_histogram,
+                ..Stage::default()
+            };
+            let envs = stage_environments(&defaults)?;
+            return run_stage(
+                cfg,
+                &a.out,
+                envs,
+                true,
+                (defaults.checkpoint_every, defaults.snapshot_every),
+                a.no_progress,
             );
         }
-        config_from_args(&a, global_dim)?
+        bail!(
+            "kprl-train needs --config FILE, a training recipe (models/policy/train.toml trains \
+             the shipped policy; docs/training.md lists the keys), or --resume with --out naming \
+             a run folder ({} holds no train_state.json)",
+            a.out.display()
+        );
     };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading the recipe {}", path.display()))?;
+    let recipe = Recipe::from_toml_str(&text, &path.display().to_string())?;
+    if !a.resume {
+        // Refused before anything runs: a finished stage is hours of training.
+        if let Some(d) = recipe
+            .stage
+            .iter()
+            .map(|s| a.out.join(&s.name))
+            .find(|d| d.join("train_state.json").exists())
+        {
+            bail!(
+                "{} holds a training run already: pass --resume to continue it, or choose \
+                 another --out",
+                d.display()
+            );
+        }
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut trainer = Trainer::new(
-        cfg.clone(),
-        scenes,
-        factory,
-        resume.then_some(a.out.as_path()),
+    // The recipe beside its stages, so the folder says how it was made.
+    std::fs::write(a.out.join("recipe.toml"), &text)
+        .with_context(|| format!("writing {}", a.out.join("recipe.toml").display()))?;
+    for (i, stage) in recipe.stage.iter().enumerate() {
+        let dir = a.out.join(&stage.name);
+        let envs = stage_environments(stage)?;
+        let global_dim = envs.1;
+        let init = stage.init_from.as_ref().map(|n| a.out.join(n));
+        let seed = a.seed + stage.seed_offset.unwrap_or(i as u64);
+        let cfg = stage.train_config(global_dim, seed, init);
+        let resume = a.resume && dir.join("train_state.json").exists();
+        if resume {
+            let saved = saved_config(&dir)?;
+            let diff =
+                config_differences(&serde_json::to_value(&saved)?, &serde_json::to_value(&cfg)?);
+            if !diff.is_empty() {
+                bail!(
+                    "stage {:?}: {} was trained with another config (differs in {}); restore \
+                     the recipe and --seed it ran with, or choose another --out",
+                    stage.name,
+                    dir.display(),
+                    diff.join(", ")
+                );
+            }
+            let state = saved_state(&dir)?;
+            if state.frames >= saved.frames && dir.join("policy.onnx").exists() {
+                eprintln!(
+                    "kprl-train: stage {:?} is done ({} frames in {})",
+                    stage.name,
+                    state.frames,
+                    dir.display()
+                );
+                continue;
+            }
+        }
+        eprintln!(
+            "kprl-train: stage {} of {}, {:?}, into {}",
+            i + 1,
+            recipe.stage.len(),
+            stage.name,
+            dir.display()
+        );
+        run_stage(
+            cfg,
+            &dir,
+            envs,
+            resume,
+            (stage.checkpoint_every, stage.snapshot_every),
+            a.no_progress,
+        )?;
+    }
+    Ok(())
+}
+
+/// The keys (dotted paths) whose values differ between two configs.
+fn config_differences(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
+    fn walk(a: &serde_json::Value, b: &serde_json::Value, at: &str, out: &mut Vec<String>) {
+        match (a, b) {
+            (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                for k in keys {
+                    let at = if at.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{at}.{k}")
+                    };
+                    let null = serde_json::Value::Null;
+                    walk(
+                        x.get(k).unwrap_or(&null),
+                        y.get(k).unwrap_or(&null),
+                        &at,
+                        out,
+                    );
+                }
+            }
+            _ if a != b => out.push(at.to_string()),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk(a, b, "", &mut out);
+    out
+}
+
+fn saved_config(dir: &Path) -> Result<TrainConfig> {
+    let p = dir.join("train_config.json");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+}
+
+fn saved_state(dir: &Path) -> Result<train::ppo::TrainState> {
+    let p = dir.join("train_state.json");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+}
+
+/// The environments a stage observes through (its extractor keys).
+fn stage_environments(
+    stage: &Stage,
+) -> Result<(PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory)> {
+    environments(
+        &stage.extractor,
+        stage.extractor_upsample as usize,
+        stage.keypoints,
+        stage.colour_histogram,
     )
-    .map_err(anyhow::Error::msg)?;
+}
+
+/// Trains one run folder to `cfg.frames` through `envs` (`stage_environments`), then
+/// exports it; `every` is (checkpoint every N updates, snapshot every N frames).
+fn run_stage(
+    cfg: TrainConfig,
+    dir: &Path,
+    envs: (PathBuf, usize, Vec<Arc<Scene>>, ExtractorFactory),
+    resume: bool,
+    every: (u64, u64),
+    no_progress: bool,
+) -> Result<()> {
+    let (ex_path, _, scenes, factory) = envs;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut trainer = Trainer::new(cfg.clone(), scenes, factory, resume.then_some(dir))
+        .map_err(anyhow::Error::msg)?;
     eprintln!(
         "kprl-train: {} ({} params), {} envs x {} steps per update, {} frames ({} imitation), reward {:?}, extractor {}{}",
         cfg.arch.fusion.as_str(),
@@ -946,7 +858,7 @@ fn train(a: TrainArgs) -> Result<()> {
             String::new()
         }
     );
-    let csv_path = a.out.join("train.csv");
+    let csv_path = dir.join("train.csv");
     let mut csv = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -956,7 +868,7 @@ fn train(a: TrainArgs) -> Result<()> {
         csv.set_len(0)?;
         writeln!(csv, "{}", UpdateStats::CSV_HEADER)?;
     }
-    let bar = if a.no_progress {
+    let bar = if no_progress {
         ProgressBar::hidden()
     } else {
         let b = ProgressBar::new(cfg.frames);
@@ -980,24 +892,23 @@ fn train(a: TrainArgs) -> Result<()> {
         );
         bar.set_position(s.frames);
         bar.set_message(msg.clone());
-        if a.no_progress {
+        if no_progress {
             eprintln!(
                 "update {} frames {} {msg} [rollout {:.1} s, optimise {:.1} s]",
                 s.update, s.frames, s.rollout_s, s.optimise_s
             );
         }
-        let every = a.snapshot_every;
-        let snapshot = every > 0 && s.frames / every > frames_before / every;
+        let (checkpoint_every, snapshot_every) = every;
+        let snapshot =
+            snapshot_every > 0 && s.frames / snapshot_every > frames_before / snapshot_every;
         frames_before = s.frames;
-        if snapshot || s.update % a.checkpoint_every.max(1) == 0 || trainer.done() {
-            trainer
-                .save_checkpoint(&a.out)
-                .map_err(anyhow::Error::msg)?;
+        if snapshot || s.update % checkpoint_every.max(1) == 0 || trainer.done() {
+            trainer.save_checkpoint(dir).map_err(anyhow::Error::msg)?;
         }
         if snapshot {
             // Copied beside, then renamed: a run killed mid-copy leaves no partial snapshot
             // (a resume would not make it again).
-            let snaps = a.out.join("snapshots");
+            let snaps = dir.join("snapshots");
             let name = format!("frames-{:07}", s.frames);
             let tmp = snaps.join(format!(".{name}.tmp"));
             let _ = std::fs::remove_dir_all(&tmp);
@@ -1007,7 +918,7 @@ fn train(a: TrainArgs) -> Result<()> {
                 "train_config.json",
                 "train_state.json",
             ] {
-                std::fs::copy(a.out.join(f), tmp.join(f))
+                std::fs::copy(dir.join(f), tmp.join(f))
                     .with_context(|| format!("snapshot {}", tmp.join(f).display()))?;
             }
             std::fs::rename(&tmp, snaps.join(&name))
@@ -1015,17 +926,15 @@ fn train(a: TrainArgs) -> Result<()> {
         }
     }
     bar.finish();
-    trainer
-        .save_checkpoint(&a.out)
-        .map_err(anyhow::Error::msg)?;
+    trainer.save_checkpoint(dir).map_err(anyhow::Error::msg)?;
     if cfg.env.privileged_goal {
         eprintln!(
-            "kprl-train: --privileged-goal run: no ONNX export (the runtime has no such input)"
+            "kprl-train: privileged_goal run: no ONNX export (the runtime has no such input)"
         );
     } else {
-        export(&a.out)?;
+        export(dir)?;
     }
-    train::plot::plot_success(&[csv_path], &a.out.join("training_curve.png"))?;
+    train::plot::plot_success(&[csv_path], &dir.join("training_curve.png"))?;
     Ok(())
 }
 
@@ -1078,16 +987,4 @@ fn export(dir: &Path) -> Result<()> {
         int8_path.display()
     );
     Ok(())
-}
-
-/// `--start-distance MIN,MAX` checked: both finite, 0 < MIN <= MAX <= 10 m.
-fn start_range(v: &[f64]) -> Result<[f64; 2]> {
-    match *v {
-        [lo, hi] if lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi && hi <= 10.0 => {
-            Ok([lo, hi])
-        }
-        _ => bail!(
-            "--start-distance {v:?}: expected MIN,MAX metres with 0 < MIN <= MAX <= 10, e.g. 0.5,2"
-        ),
-    }
 }
