@@ -973,17 +973,7 @@ fn colour_histogram_joins_the_global_descriptor() {
         .map(|&s| std::sync::Arc::new(Scene::generate(s)))
         .collect();
     let auc = |ex: &mut OnnxExtractor| {
-        let v = collect(
-            ex,
-            &scenes,
-            8,
-            24,
-            MatchRule::default(),
-            MAX_KEYPOINTS,
-            &[],
-            3,
-        )
-        .unwrap();
+        let v = collect(ex, &scenes, 8, 24, MatchRule::default(), MAX_KEYPOINTS, 3).unwrap();
         let bin = |lo: f32, hi: f32| -> Vec<&ArrivalSample> {
             v.iter()
                 .filter(|s| (lo..hi).contains(&s.geodesic_m) && s.yaw_err_deg < 60.0)

@@ -19,22 +19,8 @@ pub enum OverrunPolicy {
     Skip,
 }
 
-/// How the loop turns the policy's logits into the action it executes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ActionSelection {
-    /// What the policy asks for ([`crate::policy::Policy::preferred_action_selection`]):
-    /// `sample` for trained ONNX policies (they were trained and evaluated sampling; their
-    /// argmax can loop, e.g. the shipped policy succeeds in 0 of 240 held-out episodes
-    /// greedily, 41 sampled), unless the file's `kprl.action_selection` metadata says
-    /// otherwise; `greedy` for the deterministic builtin servo. The default.
-    Auto,
-    /// Argmax of the logits (deterministic; ties to the lower action index).
-    Greedy,
-    /// Sample from softmax(logits) with a seeded generator (`control.action_seed`, reseeded
-    /// per episode), as the policy acted during training; reproducible run to run.
-    Sample,
-}
+pub use crate::policy::ActionSelection;
+use crate::scan_memory::OpenGate;
 
 /// How a robot decides on its own that it has arrived (`control.arrival`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -218,7 +204,7 @@ pub struct ControlConfig {
     pub arrival_min_matches: Option<i64>,
     /// `arrival = "logistic"`: the fitted detector (`kprl-train arrival` prints one). Unset:
     /// the fit for the matcher (`control::LogisticArrival::default_for`).
-    pub arrival_logistic: Option<crate::control::LogisticArrival>,
+    pub arrival_logistic: Option<crate::arrival::LogisticArrival>,
     pub action_selection: ActionSelection,
     /// Seed of `action_selection = "sample"` (episode k uses a stream derived from seed, k).
     pub action_seed: i64,
@@ -322,9 +308,9 @@ impl Default for ControlConfig {
             action_selection: ActionSelection::Auto,
             action_seed: 0,
             template_score: crate::template::TemplateScore::default(),
-            scan_open_min_m: 1.0,
-            scan_stop_min_m: 0.3,
-            scan_extend_to: 8,
+            scan_open_min_m: OpenGate::RUNTIME.open_min_m as f64,
+            scan_stop_min_m: OpenGate::RUNTIME.stop_min_m as f64,
+            scan_extend_to: OpenGate::RUNTIME.extend_to as i64,
         }
     }
 }
@@ -680,16 +666,16 @@ impl Config {
     /// default).
     pub fn arrival_min_matches(&self) -> usize {
         self.control.arrival_min_matches.map_or_else(
-            || crate::control::MatchCountArrival::default_for(self.match_rule()),
+            || crate::arrival::MatchCountArrival::default_for(self.match_rule()),
             |n| n as usize,
         )
     }
 
     /// The learned arrival detector (`control.arrival_logistic`, else the matcher's fit).
-    pub fn arrival_logistic(&self) -> crate::control::LogisticArrival {
+    pub fn arrival_logistic(&self) -> crate::arrival::LogisticArrival {
         self.control
             .arrival_logistic
-            .unwrap_or_else(|| crate::control::LogisticArrival::default_for(self.match_rule()))
+            .unwrap_or_else(|| crate::arrival::LogisticArrival::default_for(self.match_rule()))
     }
 
     /// The servo gate of the hand-written policies (`control.servo_min_matches`, else the
@@ -886,27 +872,6 @@ mod tests {
             .to_string();
         assert!(
             msg.contains("template_score") || msg.contains("sharp"),
-            "{msg}"
-        );
-    }
-
-    #[test]
-    fn scan_gate_keys_parse_and_are_range_checked() {
-        let c = Config::from_toml_str(
-            "[control]\nscan_open_min_m = 1.0\nscan_stop_min_m = 0.3\n",
-            "x",
-        )
-        .unwrap();
-        let gate = crate::control::LoopConfig::from_config(&c).scan_gate;
-        assert_eq!((gate.open_min_m, gate.stop_min_m), (1.0, 0.3));
-        // The default is what the shipped policy was trained with.
-        let d = crate::control::LoopConfig::default().scan_gate;
-        assert_eq!((d.open_min_m, d.stop_min_m, d.extend_to), (1.0, 0.3, 8));
-        let msg = Config::from_toml_str("[control]\nscan_stop_min_m = -0.5\n", "x")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            msg.contains("control.scan_stop_min_m = -0.5 is out of range"),
             "{msg}"
         );
     }

@@ -12,15 +12,16 @@
 //!   (Ctrl-C) ends the episode with [`DriveBase::stop`] called before the error is returned.
 //! - Only the loop talks to the drive base.
 
-use crate::config::{ActionSelection, Config, OverrunPolicy};
+pub use crate::arrival::{LogisticArrival, MatchCountArrival};
+use crate::config::{Config, OverrunPolicy};
 use crate::features::{
     cosine_distance, fusion_weight_from_cos_dist, match_features, DescriptorCode, Features,
-    MatchRule, MatchSet, PAPER_KEYPOINTS,
+    MatchRule, MatchSet,
 };
 use crate::hal::{Camera, Clock, DriveBase, HalError};
 use crate::msg::{Action, BaseStatus, Frame, Instant, MotionReport};
 use crate::perception::{Extractor, PerceptionError};
-use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
+use crate::policy::{ActionSelection, Policy, PolicyError, PolicyInput, PolicyOutput};
 use crate::scan_memory::ScanMemory;
 use crate::stats::{LoopStats, Stage};
 use crate::template::{GoalTemplate, TemplateMatch};
@@ -195,104 +196,9 @@ pub trait ArrivalCheck {
     fn arrived(&mut self, record: &StepRecord) -> bool;
 }
 
-/// Self-decided arrival: stop when at least `min_matches` keypoints match the goal image
-/// (the published deployed variant of the method uses 15).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
-pub struct MatchCountArrival {
-    pub min_matches: usize,
-}
-
-impl MatchCountArrival {
-    /// The published deployed variant's count, kept for the ratio matcher at 48 keypoints.
-    pub const RATIO_MIN_MATCHES: usize = 15;
-    /// The smallest count whose false-positive rate on the `kprl-train arrival` views stays
-    /// at or below 0.01 with the default matcher (cosine 0.82, 256 keypoints): precision
-    /// 0.807, recall 0.302 on those views.
-    pub const COSINE_MIN_MATCHES: usize = 121;
-
-    /// The count used when `control.arrival_min_matches` is unset.
-    pub fn default_for(rule: crate::features::MatchRule) -> usize {
-        match rule {
-            crate::features::MatchRule::Cosine { .. } => Self::COSINE_MIN_MATCHES,
-            crate::features::MatchRule::Ratio { .. } => Self::RATIO_MIN_MATCHES,
-        }
-    }
-}
-
 impl ArrivalCheck for MatchCountArrival {
     fn arrived(&mut self, record: &StepRecord) -> bool {
         record.n_match >= self.min_matches
-    }
-}
-
-/// Learned arrival: a logistic model of P(success | n_match, cos_dist(g_obs, g_goal)) fitted
-/// offline on training-scene views around goals (`kprl-train arrival`), firing when the
-/// probability reaches `p_min`. Both inputs are what the loop already computes for the
-/// fusion weight, so it costs nothing and allocates nothing.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LogisticArrival {
-    pub bias: f32,
-    /// Weight of `min(n_match, match_scale) / match_scale`.
-    pub w_match: f32,
-    /// The match count's scale (the fit's keypoint count K): above it the feature saturates.
-    /// Files written before the key existed were fitted at 48.
-    #[serde(default = "LogisticArrival::paper_scale")]
-    pub match_scale: u32,
-    /// Weight of the global descriptors' cosine distance (0 = same direction, 2 = opposite).
-    pub w_cos: f32,
-    /// Fire at this probability or above.
-    pub p_min: f32,
-}
-
-impl LogisticArrival {
-    /// Fitted by `kprl-train arrival` (defaults: 100 goals x 24 views in each of the 8
-    /// training scenes, `--max-fpr 0.01`, seed 1) for the default extractor (XFeat f32,
-    /// 160x120, 1x) and the default matcher (cosine 0.82, 256 keypoints): precision
-    /// 0.805, recall 0.309 on those views. See `docs/arrival.md`.
-    pub const COSINE_K256: LogisticArrival = LogisticArrival {
-        bias: -3.689_056_2,
-        w_match: 9.818_205,
-        match_scale: 256,
-        w_cos: -1.558_520_3,
-        p_min: 0.589_178_8,
-    };
-
-    /// The same fit for the ratio matcher (0.8) at 48 keypoints: precision 0.773, recall
-    /// 0.256 on those views.
-    pub const RATIO_K48: LogisticArrival = LogisticArrival {
-        bias: 1.836_030_1,
-        w_match: 8.385_293,
-        match_scale: PAPER_KEYPOINTS as u32,
-        w_cos: -7.621_910_6,
-        p_min: 0.613_152_1,
-    };
-
-    /// The detector used when `control.arrival_logistic` is unset: the fit for the
-    /// matcher's rule. Another extractor or K needs its own fit (`kprl-train arrival`).
-    pub fn default_for(rule: crate::features::MatchRule) -> LogisticArrival {
-        match rule {
-            crate::features::MatchRule::Cosine { .. } => Self::COSINE_K256,
-            crate::features::MatchRule::Ratio { .. } => Self::RATIO_K48,
-        }
-    }
-
-    fn paper_scale() -> u32 {
-        PAPER_KEYPOINTS as u32
-    }
-
-    /// The match feature: `min(n_match, match_scale) / match_scale`.
-    pub fn match_feature(match_scale: u32, n_match: usize) -> f32 {
-        let scale = match_scale.max(1) as usize;
-        n_match.min(scale) as f32 / scale as f32
-    }
-
-    /// P(arrived) for one step's matches and global distance.
-    pub fn probability(&self, n_match: usize, cos_dist: f32) -> f32 {
-        let z = self.bias
-            + self.w_match * Self::match_feature(self.match_scale, n_match)
-            + self.w_cos * cos_dist;
-        1.0 / (1.0 + (-z).exp())
     }
 }
 
@@ -651,11 +557,18 @@ where
             return Err(LoopError::Policy(PolicyError::NonFinite));
         }
         let t4 = self.clock.now();
-        self.stats.record(Stage::Capture, t1.0 - t0.0);
-        self.stats.record(Stage::Extract, t2.0 - t1.0);
-        self.stats.record(Stage::Match, t3.0 - t2.0);
-        self.stats.record(Stage::Policy, t4.0 - t3.0);
-        self.stats.record(Stage::Work, t4.0 - t0.0);
+        // The step's record holds its stage times; the stats histograms are fed from it.
+        let mut stage_ns = [0; Stage::ALL.len()];
+        for (stage, from, to) in [
+            (Stage::Capture, t0, t1),
+            (Stage::Extract, t1, t2),
+            (Stage::Match, t2, t3),
+            (Stage::Policy, t3, t4),
+            (Stage::Work, t0, t4),
+        ] {
+            stage_ns[stage as usize] = to.0 - from.0;
+            self.stats.record(stage, stage_ns[stage as usize]);
+        }
 
         let action = match self.cfg.action_selection {
             // `Auto` was resolved in `new`; a policy answering `Auto` gets argmax.
@@ -665,12 +578,6 @@ where
                 sample_action(&output.logits, self.sampler)
             }
         };
-        let mut stage_ns = [0; Stage::ALL.len()];
-        stage_ns[Stage::Capture as usize] = t1.0 - t0.0;
-        stage_ns[Stage::Extract as usize] = t2.0 - t1.0;
-        stage_ns[Stage::Match as usize] = t3.0 - t2.0;
-        stage_ns[Stage::Policy as usize] = t4.0 - t3.0;
-        stage_ns[Stage::Work as usize] = t4.0 - t0.0;
         self.last = StepRecord {
             step,
             t0,
@@ -713,13 +620,13 @@ where
         // Dead reckoning from what was sent, as the robot would.
         self.memory.commit(action);
         let t5 = self.clock.now();
-        self.stats
-            .record_jitter(t_issue.signed_nanos_since(deadline));
-        self.stats.record(Stage::Command, t5.0 - t_issue.0);
-        self.stats.commands += 1;
         self.last.action = Some(action);
         self.last.stage_ns[Stage::Command as usize] = t5.0 - t_issue.0;
         self.last.jitter_ns = t_issue.signed_nanos_since(deadline);
+        self.stats
+            .record(Stage::Command, self.last.stage_ns[Stage::Command as usize]);
+        self.stats.record_jitter(self.last.jitter_ns);
+        self.stats.commands += 1;
 
         let motion = self.wait_motion(t5)?;
         Ok((StepOutcome::Moved, motion))
@@ -748,6 +655,27 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scan_gate_keys_parse_and_are_range_checked() {
+        let c = crate::config::Config::from_toml_str(
+            "[control]\nscan_open_min_m = 1.0\nscan_stop_min_m = 0.3\n",
+            "x",
+        )
+        .unwrap();
+        let gate = LoopConfig::from_config(&c).scan_gate;
+        assert_eq!((gate.open_min_m, gate.stop_min_m), (1.0, 0.3));
+        // The default is what the shipped policy was trained with.
+        let d = LoopConfig::default().scan_gate;
+        assert_eq!((d.open_min_m, d.stop_min_m, d.extend_to), (1.0, 0.3, 8));
+        let msg = crate::config::Config::from_toml_str("[control]\nscan_stop_min_m = -0.5\n", "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("control.scan_stop_min_m = -0.5 is out of range"),
+            "{msg}"
+        );
+    }
 
     #[test]
     fn self_arrival_rules_fire_on_what_they_read() {

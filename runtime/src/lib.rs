@@ -17,6 +17,7 @@
 //! This crate never names a driver or the simulator; binaries wire a backend into the loop.
 
 pub mod alloc_scope;
+pub mod arrival;
 pub mod clock;
 pub mod config;
 pub mod control;

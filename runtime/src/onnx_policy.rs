@@ -15,9 +15,9 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::plan::SimpleState;
 use tract_onnx::tract_hir::infer::Factoid;
 
-use crate::config::ActionSelection;
 use crate::features::{MatchRule, MATCH_FEATURE_DIM, MAX_KEYPOINTS, PAPER_KEYPOINTS};
 use crate::onnx_extractor::{metadata_props, output_names};
+use crate::policy::ActionSelection;
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput};
 
 /// Names, shapes and metadata of a kprl policy ONNX file.
@@ -117,7 +117,7 @@ impl Default for TrainedObservation {
             match_rule: MatchRule::default(),
             colour_histogram: false,
             template_score: crate::template::TemplateScore::default(),
-            scan_gate: crate::control::LoopConfig::default().scan_gate,
+            scan_gate: crate::scan_memory::OpenGate::RUNTIME,
         }
     }
 }

@@ -1,13 +1,29 @@
 //! The policy interface: matched-keypoint features + global descriptors in, an action out.
 //!
-//! The production policy is the KeypointRL network exported to ONNX and run by tract (issue:
-//! policy); it carries a recurrent hidden state, reset at the start of every episode.
+//! The production policy is the KeypointRL network exported to ONNX and run by tract
+//! (`onnx_policy`); it carries a recurrent hidden state, reset at the start of every episode.
 
-use crate::config::ActionSelection;
 use crate::features::MatchSet;
 use crate::msg::Action;
 use crate::scan_memory::ScanMemory;
 use crate::template::TemplateMatch;
+
+/// How the loop turns the policy's logits into the action it executes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionSelection {
+    /// What the policy asks for ([`Policy::preferred_action_selection`]):
+    /// `sample` for trained ONNX policies (they were trained and evaluated sampling; their
+    /// argmax can loop, e.g. the shipped policy succeeds in 0 of 240 held-out episodes
+    /// greedily, 41 sampled), unless the file's `kprl.action_selection` metadata says
+    /// otherwise; `greedy` for the deterministic builtin servo. The default.
+    Auto,
+    /// Argmax of the logits (deterministic; ties to the lower action index).
+    Greedy,
+    /// Sample from softmax(logits) with a seeded generator (`control.action_seed`, reseeded
+    /// per episode), as the policy acted during training; reproducible run to run.
+    Sample,
+}
 
 /// What the policy sees at one step (borrowed from the loop's preallocated buffers).
 #[derive(Clone, Copy, Debug)]

@@ -41,6 +41,14 @@ pub struct OpenGate {
 }
 
 impl OpenGate {
+    /// The runtime's rules (`control.scan_*`'s defaults): what the shipped policy was
+    /// trained with.
+    pub const RUNTIME: OpenGate = OpenGate {
+        open_min_m: 1.0,
+        stop_min_m: 0.3,
+        extend_to: 8,
+    };
+
     /// How far below the circle's chosen score the view may fall and still extend an
     /// advance.
     pub const KEEP_MARGIN: f32 = 0.05;

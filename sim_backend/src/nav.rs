@@ -1,21 +1,29 @@
 //! Navigability and geodesic distance.
 //!
 //! [`NavGrid`] samples the scene on a fine grid ([`NAV_RES`] = 0.05 m): a nav cell is
-//! navigable when the agent disk (radius [`AGENT_RADIUS`]) centred on it overlaps no
+//! navigable when the agent disk ([`Occupancy::agent_fits`]) centred on it overlaps no
 //! blocked scene cell — the occupancy grid inflated by the agent radius.
 //! [`DistanceField`] holds geodesic distances to one goal, from Dijkstra with 16
 //! neighbours (the 8 king moves and 8 knight moves, the latter only when the two cells
 //! they pass are navigable). The 16-neighbour metric overestimates straight-line distance
 //! by at most ~2.7 % (8-neighbour Dijkstra: ~8 %).
 
-use crate::scene::{Scene, AGENT_RADIUS, CELL};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
 /// Nav grid resolution in metres (half a scene cell).
 pub const NAV_RES: f32 = 0.05;
-const SUB: usize = 2; // nav cells per scene cell along each axis
-const _: () = assert!((CELL / NAV_RES) as usize == SUB);
+/// Nav cells per map cell along each axis.
+pub const SUB: usize = 2;
+
+/// The map a [`NavGrid`] samples (the scene implements it): its size in map cells of
+/// `SUB * NAV_RES` metres, and whether the agent's disk fits at a point.
+pub trait Occupancy {
+    /// Map cells along x and y.
+    fn cells(&self) -> (usize, usize);
+    /// The agent's disk centred on world point (x, y) overlaps no blocked cell.
+    fn agent_fits(&self, x: f32, y: f32) -> bool;
+}
 
 #[derive(Clone, Debug, Default)]
 pub struct NavGrid {
@@ -29,9 +37,9 @@ impl NavGrid {
         Self::default()
     }
 
-    pub fn build(scene: &Scene) -> NavGrid {
-        let nx = scene.nx * SUB;
-        let ny = scene.ny * SUB;
+    pub fn build(map: &impl Occupancy) -> NavGrid {
+        let (cx, cy) = map.cells();
+        let (nx, ny) = (cx * SUB, cy * SUB);
         let mut g = NavGrid {
             nx,
             ny,
@@ -39,27 +47,29 @@ impl NavGrid {
         };
         for b in 0..ny {
             for a in 0..nx {
-                g.navigable[b * nx + a] = Self::cell_ok(scene, a, b);
+                g.navigable[b * nx + a] = Self::cell_ok(map, a, b);
             }
         }
         g
     }
 
-    fn cell_ok(scene: &Scene, a: usize, b: usize) -> bool {
+    fn cell_ok(map: &impl Occupancy, a: usize, b: usize) -> bool {
         let (x, y) = Self::centre_of(a, b);
-        !scene.disk_collides(x, y, AGENT_RADIUS)
+        map.agent_fits(x, y)
     }
 
-    /// Recomputes navigability around a changed rectangle of scene cells.
-    pub fn update_region(&mut self, scene: &Scene, r: crate::scene::CellRect) {
-        let pad = 2; // scene cells: covers the agent radius
-        let a0 = ((r.x0 - pad).max(0) as usize) * SUB;
-        let a1 = (((r.x1 + pad) as usize).min(scene.nx)) * SUB;
-        let b0 = ((r.y0 - pad).max(0) as usize) * SUB;
-        let b1 = (((r.y1 + pad) as usize).min(scene.ny)) * SUB;
+    /// Recomputes navigability around a changed rectangle of map cells
+    /// `[x0, x1) x [y0, y1)`.
+    pub fn update_region(&mut self, map: &impl Occupancy, [x0, y0, x1, y1]: [i32; 4]) {
+        let pad = 2; // map cells: covers the agent radius
+        let (cx, cy) = map.cells();
+        let a0 = ((x0 - pad).max(0) as usize) * SUB;
+        let a1 = (((x1 + pad).max(0) as usize).min(cx)) * SUB;
+        let b0 = ((y0 - pad).max(0) as usize) * SUB;
+        let b1 = (((y1 + pad).max(0) as usize).min(cy)) * SUB;
         for b in b0..b1 {
             for a in a0..a1 {
-                self.navigable[b * self.nx + a] = Self::cell_ok(scene, a, b);
+                self.navigable[b * self.nx + a] = Self::cell_ok(map, a, b);
             }
         }
     }
@@ -347,41 +357,4 @@ fn nearest_finite(f: &DistanceField, x: f32, y: f32) -> Option<(usize, usize)> {
         }
     }
     best.map(|(_, a, b)| (a, b))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::scene::Scene;
-
-    #[test]
-    fn geodesic_is_close_to_euclid_in_open_space_and_longer_around_walls() {
-        let s = Scene::generate(101);
-        // Find a room and two navigable points inside it with a clear straight line.
-        let room = &s.rooms[0];
-        let cx = (room.rect.x0 + room.rect.x1) as f32 * 0.5 * CELL;
-        let cy = (room.rect.y0 + room.rect.y1) as f32 * 0.5 * CELL;
-        let f = DistanceField::from_goal(&s.nav, cx, cy, f32::INFINITY).expect("goal");
-        let mut checked = 0;
-        for (a, b) in s.nav.navigable_cells().step_by(37) {
-            let (x, y) = NavGrid::centre_of(a, b);
-            let d = f.at(x, y);
-            let e = ((x - cx).powi(2) + (y - cy).powi(2)).sqrt();
-            assert!(
-                d.is_finite(),
-                "connected scene: every navigable cell reachable"
-            );
-            assert!(d >= e - 0.06, "geodesic {d} below euclid {e}");
-            checked += 1;
-        }
-        assert!(checked > 100);
-        // A straight open segment of ~1 m: geodesic within 3 % + a cell.
-        let (x, y) = (cx + 1.0, cy);
-        if !s.disk_collides(x, y, AGENT_RADIUS) && !s.disk_collides(cx + 0.5, cy, AGENT_RADIUS) {
-            let d = f.at(x, y);
-            assert!(d < 1.0 * 1.03 + 0.05, "open-space geodesic {d}");
-        }
-        let path = f.path_from(cx + 1.0, cy);
-        assert!(path.len() >= 2);
-    }
 }

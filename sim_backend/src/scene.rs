@@ -14,7 +14,7 @@
 //!   navigable start. Furniture that would cut off a pocket is not placed.
 //! - Doorways keep 0.6 m of furniture-free clearance on both sides.
 
-use crate::nav::NavGrid;
+use crate::nav::{NavGrid, Occupancy};
 use crate::rng::{mix_seed, Rng};
 use crate::texture::{self, Image, Material, TexId, TextureAtlas};
 
@@ -26,6 +26,8 @@ pub const WALL_HEIGHT: f32 = 2.6;
 pub const CAMERA_HEIGHT: f32 = 1.25;
 /// Agent radius in metres.
 pub const AGENT_RADIUS: f32 = 0.1;
+// The nav grid samples each scene cell SUB x SUB times.
+const _: () = assert!((CELL / crate::nav::NAV_RES) as usize == crate::nav::SUB);
 
 /// Seeds of the 8 training scenes (as the paper trains on 8 Gibson scenes).
 pub const TRAIN_SCENE_SEEDS: [u64; 8] = [101, 102, 103, 104, 105, 106, 107, 108];
@@ -905,7 +907,7 @@ impl Scene {
             }
         }
         let mut nav = std::mem::take(&mut self.nav);
-        nav.update_region(self, rect);
+        nav.update_region(self, [rect.x0, rect.y0, rect.x1, rect.y1]);
         if nav.is_connected() && nav.count() > 0 {
             self.nav = nav;
             self.boxes.push(BoxObstacle {
@@ -925,7 +927,7 @@ impl Scene {
                     k += 1;
                 }
             }
-            nav.update_region(self, rect);
+            nav.update_region(self, [rect.x0, rect.y0, rect.x1, rect.y1]);
             self.nav = nav;
             self.textures
                 .texels
@@ -1006,6 +1008,16 @@ impl Scene {
     }
 }
 
+impl Occupancy for Scene {
+    fn cells(&self) -> (usize, usize) {
+        (self.nx, self.ny)
+    }
+
+    fn agent_fits(&self, x: f32, y: f32) -> bool {
+        !self.disk_collides(x, y, AGENT_RADIUS)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1081,5 +1093,36 @@ mod tests {
         assert_eq!("test".parse::<Split>().unwrap(), Split::Test);
         assert_eq!("val".parse::<Split>().unwrap(), Split::Val);
         assert!("valid".parse::<Split>().is_err());
+    }
+
+    #[test]
+    fn nav_geodesic_is_close_to_euclid_in_open_space_and_longer_around_walls() {
+        let s = Scene::generate(101);
+        // Find a room and two navigable points inside it with a clear straight line.
+        let room = &s.rooms[0];
+        let cx = (room.rect.x0 + room.rect.x1) as f32 * 0.5 * CELL;
+        let cy = (room.rect.y0 + room.rect.y1) as f32 * 0.5 * CELL;
+        let f = crate::nav::DistanceField::from_goal(&s.nav, cx, cy, f32::INFINITY).expect("goal");
+        let mut checked = 0;
+        for (a, b) in s.nav.navigable_cells().step_by(37) {
+            let (x, y) = crate::nav::NavGrid::centre_of(a, b);
+            let d = f.at(x, y);
+            let e = ((x - cx).powi(2) + (y - cy).powi(2)).sqrt();
+            assert!(
+                d.is_finite(),
+                "connected scene: every navigable cell reachable"
+            );
+            assert!(d >= e - 0.06, "geodesic {d} below euclid {e}");
+            checked += 1;
+        }
+        assert!(checked > 100);
+        // A straight open segment of ~1 m: geodesic within 3 % + a cell.
+        let (x, y) = (cx + 1.0, cy);
+        if !s.disk_collides(x, y, AGENT_RADIUS) && !s.disk_collides(cx + 0.5, cy, AGENT_RADIUS) {
+            let d = f.at(x, y);
+            assert!(d < 1.0 * 1.03 + 0.05, "open-space geodesic {d}");
+        }
+        let path = f.path_from(cx + 1.0, cy);
+        assert!(path.len() >= 2);
     }
 }
