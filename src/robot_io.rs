@@ -140,18 +140,10 @@ pub fn drive_watchdog_setup(cfg: &Config, drives: Drives) -> Result<(DriveWatchd
                         format!("kprl's table: {}", k.board),
                     )
                 }
-                (None, None, None) if drives == Drives::Simulated && hardware.is_none() => {
-                    let f = SimFirmware::S1_0_6_10;
-                    (
-                        WatchdogEndpoints {
-                            firmware: f.version,
-                            hardware: Some(f.hardware),
-                            watchdog_timeout: f.watchdog_timeout_id,
-                            enable_watchdog: f.enable_watchdog_id,
-                        },
-                        "the simulated drives' build, an ODrive S1".to_string(),
-                    )
-                }
+                (None, None, None) if drives == Drives::Simulated && hardware.is_none() => (
+                    SimFirmware::S1_0_6_10.endpoints(),
+                    "the simulated drives' build, an ODrive S1".to_string(),
+                ),
                 _ => bail!(
                     "can.protocol = \"odrive-v0.6\": kprl-run writes the drives' watchdog \
                      (can.drive_watchdog_ms) over RxSdo and reads it back before arming, and the \

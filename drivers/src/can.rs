@@ -247,47 +247,32 @@ pub trait CanBus {
     }
 }
 
-impl<T: CanBus + ?Sized> CanBus for &mut T {
-    fn try_send(&mut self, frame: &CanFrame) -> Result<(), CanError> {
-        (**self).try_send(frame)
-    }
-    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
-        (**self).recv_timeout(timeout)
-    }
-    fn state(&self) -> BusState {
-        (**self).state()
-    }
-    fn stats(&self) -> BusStats {
-        (**self).stats()
-    }
-    fn discard_pending_tx(&mut self) -> usize {
-        (**self).discard_pending_tx()
-    }
-    fn flush_link(&mut self) -> Result<usize, CanError> {
-        (**self).flush_link()
-    }
+/// A borrowed or boxed bus is the bus: every call goes to the one behind it.
+macro_rules! forward_can_bus {
+    ($($ty:ty),+) => {$(
+        impl<T: CanBus + ?Sized> CanBus for $ty {
+            fn try_send(&mut self, frame: &CanFrame) -> Result<(), CanError> {
+                (**self).try_send(frame)
+            }
+            fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
+                (**self).recv_timeout(timeout)
+            }
+            fn state(&self) -> BusState {
+                (**self).state()
+            }
+            fn stats(&self) -> BusStats {
+                (**self).stats()
+            }
+            fn discard_pending_tx(&mut self) -> usize {
+                (**self).discard_pending_tx()
+            }
+            fn flush_link(&mut self) -> Result<usize, CanError> {
+                (**self).flush_link()
+            }
+        }
+    )+};
 }
-
-impl<T: CanBus + ?Sized> CanBus for Box<T> {
-    fn try_send(&mut self, frame: &CanFrame) -> Result<(), CanError> {
-        (**self).try_send(frame)
-    }
-    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<CanFrame>, CanError> {
-        (**self).recv_timeout(timeout)
-    }
-    fn state(&self) -> BusState {
-        (**self).state()
-    }
-    fn stats(&self) -> BusStats {
-        (**self).stats()
-    }
-    fn discard_pending_tx(&mut self) -> usize {
-        (**self).discard_pending_tx()
-    }
-    fn flush_link(&mut self) -> Result<usize, CanError> {
-        (**self).flush_link()
-    }
-}
+forward_can_bus!(&mut T, Box<T>);
 
 // ---- Linux error-frame decoding (linux/can/error.h), pure so it is testable without a kernel.
 

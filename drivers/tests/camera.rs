@@ -55,6 +55,33 @@ impl FrameSource for Recorded {
     }
 }
 
+/// A camera thread over `frames` in `(width, height, pixel)` format, converting to
+/// `out_size` frames, and the gate that releases the recorded frames to it.
+fn start_recorded(
+    (width, height, pixel): (u32, u32, PixelFormat),
+    frames: Vec<Vec<u8>>,
+    (out_w, out_h): (u32, u32),
+    frame_timeout: Duration,
+) -> (ThreadedCamera, Arc<(Mutex<Gate>, Condvar)>) {
+    let gate = Arc::new((Mutex::new(Gate::default()), Condvar::new()));
+    let src = Recorded {
+        fmt: SourceFormat {
+            width,
+            height,
+            pixel,
+        },
+        frames,
+        next: 0,
+        gate: gate.clone(),
+    };
+    let cfg = CameraConfig {
+        width: out_w,
+        height: out_h,
+        frame_timeout,
+    };
+    (ThreadedCamera::start(src, cfg).unwrap(), gate)
+}
+
 fn release(gate: &Arc<(Mutex<Gate>, Condvar)>, n: usize) {
     gate.0.lock().unwrap().released += n;
     gate.1.notify_all();
@@ -85,23 +112,12 @@ fn capture_returns_the_freshest_yuyv_frame_with_its_timestamp() {
     let frames: Vec<Vec<u8>> = (0..5)
         .map(|i| yuyv(w, h, (40 + 40 * i as u8, 128, 128)))
         .collect();
-    let gate = Arc::new((Mutex::new(Gate::default()), Condvar::new()));
-    let src = Recorded {
-        fmt: SourceFormat {
-            width: w,
-            height: h,
-            pixel: PixelFormat::Yuyv,
-        },
+    let (mut cam, gate) = start_recorded(
+        (w, h, PixelFormat::Yuyv),
         frames,
-        next: 0,
-        gate: gate.clone(),
-    };
-    let cfg = CameraConfig {
-        width: 32,
-        height: 32,
-        frame_timeout: Duration::from_millis(200),
-    };
-    let mut cam = ThreadedCamera::start(src, cfg).unwrap();
+        (32, 32),
+        Duration::from_millis(200),
+    );
     assert_eq!(cam.resolution(), (32, 32));
     let mut out = Frame::new(32, 32);
     // The camera runs ahead of the loop: five frames arrive before the loop looks.
@@ -155,23 +171,12 @@ fn a_real_mjpeg_frame_decodes_and_resizes() {
         .encode(&rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
         .unwrap();
     assert_eq!(&jpeg[..2], &[0xFF, 0xD8], "a real JPEG");
-    let gate = Arc::new((Mutex::new(Gate::default()), Condvar::new()));
-    let src = Recorded {
-        fmt: SourceFormat {
-            width: w,
-            height: h,
-            pixel: PixelFormat::Mjpeg,
-        },
-        frames: vec![jpeg, vec![0xFF, 0xD8, 0x00]],
-        next: 0,
-        gate: gate.clone(),
-    };
-    let cfg = CameraConfig {
-        width: 32,
-        height: 32,
-        frame_timeout: Duration::from_millis(200),
-    };
-    let mut cam = ThreadedCamera::start(src, cfg).unwrap();
+    let (mut cam, gate) = start_recorded(
+        (w, h, PixelFormat::Mjpeg),
+        vec![jpeg, vec![0xFF, 0xD8, 0x00]],
+        (32, 32),
+        Duration::from_millis(200),
+    );
     release(&gate, 1);
     wait_captured(&cam, 1);
     let mut out = Frame::new(32, 32);
@@ -197,23 +202,12 @@ fn a_real_mjpeg_frame_decodes_and_resizes() {
 
 #[test]
 fn an_unplugged_camera_is_disconnected() {
-    let gate = Arc::new((Mutex::new(Gate::default()), Condvar::new()));
-    let src = Recorded {
-        fmt: SourceFormat {
-            width: 8,
-            height: 8,
-            pixel: PixelFormat::Yuyv,
-        },
-        frames: vec![yuyv(8, 8, (128, 128, 128))],
-        next: 0,
-        gate: gate.clone(),
-    };
-    let cfg = CameraConfig {
-        width: 8,
-        height: 8,
-        frame_timeout: Duration::from_secs(5),
-    };
-    let mut cam = ThreadedCamera::start(src, cfg).unwrap();
+    let (mut cam, gate) = start_recorded(
+        (8, 8, PixelFormat::Yuyv),
+        vec![yuyv(8, 8, (128, 128, 128))],
+        (8, 8),
+        Duration::from_secs(5),
+    );
     gate.0.lock().unwrap().unplugged = true;
     gate.1.notify_all();
     let mut out = Frame::new(8, 8);

@@ -19,13 +19,25 @@ use std::time::Duration;
 const MS: Duration = Duration::from_millis(1);
 
 fn sim_ids() -> WatchdogEndpoints {
-    let f = SimFirmware::S1_0_6_10;
-    WatchdogEndpoints {
-        firmware: f.version,
-        hardware: Some(f.hardware),
-        watchdog_timeout: f.watchdog_timeout_id,
-        enable_watchdog: f.enable_watchdog_id,
+    SimFirmware::S1_0_6_10.endpoints()
+}
+
+/// RxSdo frames (command 0x004) in the bus log since it was last taken.
+fn sdo_writes(d: &mut SimCanDrive) -> usize {
+    d.bus()
+        .take_log()
+        .iter()
+        .filter(|(_, f)| f.id() & 0x1F == 0x004)
+        .count()
+}
+
+/// Start-up was refused: the base is not ready, neither axis armed, and a command fails.
+fn assert_nothing_armed(d: &mut SimCanDrive, what: &str) {
+    assert!(!d.base.is_ready(), "{what}");
+    for n in [&d.pair.left, &d.pair.right] {
+        assert_eq!(n.axis_state(), axis_state::IDLE, "{what}: never armed");
     }
+    assert!(d.base.execute(Action::Forward).is_err(), "{what}");
 }
 
 /// Fresh drives (watchdog off) and a base that configures it with `endpoints`.
@@ -126,12 +138,7 @@ fn wrong_endpoint_ids_or_firmware_are_refused_and_nothing_arms() {
         }
         // A drive of another version or board is asked its version and nothing else: an
         // RxSdo at ids meant for another build would set some other property.
-        let writes = d
-            .bus()
-            .take_log()
-            .iter()
-            .filter(|(_, f)| f.id() & 0x1F == 0x004)
-            .count();
+        let writes = sdo_writes(&mut d);
         if what == "ids" {
             assert!(
                 writes > 0,
@@ -141,11 +148,7 @@ fn wrong_endpoint_ids_or_firmware_are_refused_and_nothing_arms() {
             assert!(text.contains("nothing was written"), "{text}");
             assert_eq!(writes, 0, "{what}: RxSdo sent to a drive of another build");
         }
-        assert!(!d.base.is_ready());
-        for n in [&d.pair.left, &d.pair.right] {
-            assert_eq!(n.axis_state(), axis_state::IDLE, "{what}: never armed");
-        }
-        assert!(d.base.execute(Action::Forward).is_err());
+        assert_nothing_armed(&mut d, what);
     }
 }
 
@@ -183,11 +186,7 @@ fn a_watchdog_read_back_that_differs_from_the_write_is_refused_and_nothing_arms(
         "TxSdo answered"
     );
     assert_eq!(d.pair.right.watchdog(), Some(Duration::from_secs(1)));
-    assert!(!d.base.is_ready());
-    for n in [&d.pair.left, &d.pair.right] {
-        assert_eq!(n.axis_state(), axis_state::IDLE, "never armed");
-    }
-    assert!(d.base.execute(Action::Forward).is_err());
+    assert_nothing_armed(&mut d, "read-back");
 }
 
 /// The drives are not the same build: the right one is an ODrive Micro on the same firmware
@@ -228,12 +227,7 @@ fn a_drive_of_another_build_or_a_silent_one_means_no_write_to_either() {
         } else {
             assert!(err.contains("no Get_Version answer"), "{err}");
         }
-        let writes = d
-            .bus()
-            .take_log()
-            .iter()
-            .filter(|(_, f)| f.id() & 0x1F == 0x004)
-            .count();
+        let writes = sdo_writes(&mut d);
         assert_eq!(writes, 0, "{case}: an RxSdo went out");
         for n in [&d.pair.left, &d.pair.right] {
             assert_eq!(n.axis_state(), axis_state::IDLE, "{case}: never armed");

@@ -171,40 +171,54 @@ impl MatchSet {
     }
 }
 
+/// `fn $name(obs, goal, d, row, col)`: runs `$tiled` with tiles of 4 rows x 16 columns
+/// under AVX2 (checked at run time; one 8-lane register per 8 columns), else 4 x 8 on
+/// baseline SSE2.
+macro_rules! tiled_dispatch {
+    ($(#[$doc:meta])* $name:ident, $avx2:ident, $tiled:ident, $best:ty) => {
+        $(#[$doc])*
+        fn $name(
+            obs: &Features,
+            goal: &Features,
+            d: usize,
+            row: &mut [$best; MAX_KEYPOINTS],
+            col: &mut [$best; MAX_KEYPOINTS],
+        ) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 (checked above).
+                    unsafe { $avx2(obs, goal, d, row, col) };
+                    return;
+                }
+            }
+            $tiled::<4, 8>(obs, goal, d, row, col);
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx,avx2")]
+        unsafe fn $avx2(
+            obs: &Features,
+            goal: &Features,
+            d: usize,
+            row: &mut [$best; MAX_KEYPOINTS],
+            col: &mut [$best; MAX_KEYPOINTS],
+        ) {
+            $tiled::<4, 16>(obs, goal, d, row, col);
+        }
+    };
+}
+
 /// Row and column (argmin, min, second min) of the squared-distance matrix, as
 /// [`push_best_two`] over all pairs in order would give, computed in tiles like
 /// [`best_cosines`] (each distance summed over `k = 0..d` in order from 0.0: bit-identical).
 type BestTwo = (u16, f32, f32);
-
-fn best_two_sq_dists(
-    obs: &Features,
-    goal: &Features,
-    d: usize,
-    row: &mut [BestTwo; MAX_KEYPOINTS],
-    col: &mut [BestTwo; MAX_KEYPOINTS],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked above).
-            unsafe { best_two_sq_dists_avx2(obs, goal, d, row, col) };
-            return;
-        }
-    }
-    best_two_sq_dists_tiled::<4, 8>(obs, goal, d, row, col);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx,avx2")]
-unsafe fn best_two_sq_dists_avx2(
-    obs: &Features,
-    goal: &Features,
-    d: usize,
-    row: &mut [BestTwo; MAX_KEYPOINTS],
-    col: &mut [BestTwo; MAX_KEYPOINTS],
-) {
-    best_two_sq_dists_tiled::<4, 16>(obs, goal, d, row, col);
-}
+tiled_dispatch!(
+    best_two_sq_dists,
+    best_two_sq_dists_avx2,
+    best_two_sq_dists_tiled,
+    BestTwo
+);
 
 /// [`push_best_two`] without branches, on one lane's (argmin, min, second min).
 #[inline(always)]
@@ -232,42 +246,23 @@ fn best_two_sq_dists_tiled<const R: usize, const C: usize>(
         return;
     }
     let mut gt = [0.0f32; MAX_KEYPOINTS * MAX_DESC_DIM];
-    for (j, kg) in goal.keypoints.iter().enumerate() {
-        let tile = &mut gt[(j / C) * MAX_DESC_DIM * C..][..MAX_DESC_DIM * C];
-        for k in 0..d {
-            tile[k * C + j % C] = kg.desc[k];
-        }
-    }
+    goal_tiles::<C>(goal, d, &mut gt);
     let ng_tiles = ng.div_ceil(C) * C;
     let mut col_1 = [f32::INFINITY; MAX_KEYPOINTS];
     let mut col_2 = [f32::INFINITY; MAX_KEYPOINTS];
     let mut col_i = [0u32; MAX_KEYPOINTS];
     for i0 in (0..no).step_by(R) {
-        let rows: [&[f32; MAX_DESC_DIM]; R] =
-            core::array::from_fn(|r| &obs.keypoints[(i0 + r).min(no - 1)].desc);
+        let rows = obs_rows::<R>(obs, i0);
         let nr = R.min(no - i0);
         let mut row_1 = [[f32::INFINITY; C]; R];
         let mut row_2 = [[f32::INFINITY; C]; R];
         let mut row_i = [[0u32; C]; R];
         for j0 in (0..ng_tiles).step_by(C) {
-            let mut acc = [[0.0f32; C]; R];
-            let tile = &gt[j0 * MAX_DESC_DIM..][..MAX_DESC_DIM * C];
-            for k in 0..d {
-                let g: &[f32; C] = tile[k * C..k * C + C].try_into().expect("C columns");
-                for r in 0..R {
-                    let o = rows[r][k];
-                    for c in 0..C {
-                        let t = o - g[c];
-                        acc[r][c] += t * t;
-                    }
-                }
-            }
             // Padding columns are never nearest nor second nearest.
-            for a in acc.iter_mut() {
-                for v in a[ng.min(j0 + C) - j0..].iter_mut() {
-                    *v = f32::INFINITY;
-                }
-            }
+            let acc = tile_sums::<R, C>(&rows, &gt, j0, ng, d, f32::INFINITY, |o, g| {
+                let t = o - g;
+                t * t
+            });
             for r in 0..R {
                 for c in 0..C {
                     let j = (j0 + c) as u32;
@@ -309,44 +304,79 @@ fn best_two_sq_dists_tiled<const R: usize, const C: usize>(
     }
 }
 
-/// Best similarity (and its index, first maximum on ties) of every observation row and
-/// goal column of the `obs x goal` cosine matrix, without storing the matrix.
-///
-/// The matcher's 256 x 256 x 64 product is most of its time. The goal's descriptors are
-/// transposed once into tiles of 8 or 16 columns (64 KiB on the stack), so a tile of 4 observation
-/// rows x 8 or 16 goal columns is a broadcast-multiply-add over `d` with the whole tile in
-/// vector registers and no horizontal sums. Each similarity is still summed over `k = 0..d`
-/// in order from 0.0, as the definition: the values are bit-identical to plain loops.
-/// AVX2 (checked at run time; one 8-lane register per 8 columns) or baseline SSE2.
-fn best_cosines(
-    obs: &Features,
+/// The goal's descriptors by tile of `C` columns, each tile `MAX_DESC_DIM x C` and
+/// contiguous (a `d x n` layout with rows 1 KiB apart thrashed L1: every row of a tile fell
+/// in the same few cache sets). Columns past the goal's keypoints stay zero.
+#[inline(always)]
+fn goal_tiles<const C: usize>(
     goal: &Features,
     d: usize,
-    row: &mut [(u16, f32); MAX_KEYPOINTS],
-    col: &mut [(u16, f32); MAX_KEYPOINTS],
+    gt: &mut [f32; MAX_KEYPOINTS * MAX_DESC_DIM],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked above).
-            unsafe { best_cosines_avx2(obs, goal, d, row, col) };
-            return;
+    for (j, kg) in goal.keypoints.iter().enumerate() {
+        let tile = &mut gt[(j / C) * MAX_DESC_DIM * C..][..MAX_DESC_DIM * C];
+        for k in 0..d {
+            tile[k * C + j % C] = kg.desc[k];
         }
     }
-    best_cosines_tiled::<4, 8>(obs, goal, d, row, col);
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx,avx2")]
-unsafe fn best_cosines_avx2(
-    obs: &Features,
-    goal: &Features,
-    d: usize,
-    row: &mut [(u16, f32); MAX_KEYPOINTS],
-    col: &mut [(u16, f32); MAX_KEYPOINTS],
-) {
-    best_cosines_tiled::<4, 16>(obs, goal, d, row, col);
+/// The `R` observation descriptors from row `i0`. The last tile repeats the last row where
+/// the count is not a multiple of `R` (callers drop those results).
+#[inline(always)]
+fn obs_rows<const R: usize>(obs: &Features, i0: usize) -> [&[f32; MAX_DESC_DIM]; R] {
+    let last = obs.keypoints.len() - 1;
+    core::array::from_fn(|r| &obs.keypoints[(i0 + r).min(last)].desc)
 }
+
+/// One `R x C` tile from goal column `j0`: `acc[r][c] = sum over k in 0..d of term(obs_r[k],
+/// goal_c[k])`, summed in order from 0.0 as the definition (bit-identical to plain loops),
+/// with the whole tile in vector registers. Columns at or past `ng` are set to `pad`.
+// Index loops on purpose: fixed-size tiles the compiler unrolls into vector registers.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn tile_sums<const R: usize, const C: usize>(
+    rows: &[&[f32; MAX_DESC_DIM]; R],
+    gt: &[f32; MAX_KEYPOINTS * MAX_DESC_DIM],
+    j0: usize,
+    ng: usize,
+    d: usize,
+    pad: f32,
+    term: impl Fn(f32, f32) -> f32,
+) -> [[f32; C]; R] {
+    let mut acc = [[0.0f32; C]; R];
+    let tile = &gt[j0 * MAX_DESC_DIM..][..MAX_DESC_DIM * C];
+    for k in 0..d {
+        let g: &[f32; C] = tile[k * C..k * C + C].try_into().expect("C columns");
+        for r in 0..R {
+            let o = rows[r][k];
+            for c in 0..C {
+                acc[r][c] += term(o, g[c]);
+            }
+        }
+    }
+    for a in acc.iter_mut() {
+        for v in a[ng.min(j0 + C) - j0..].iter_mut() {
+            *v = pad;
+        }
+    }
+    acc
+}
+
+tiled_dispatch!(
+    /// Best similarity (and its index, first maximum on ties) of every observation row and
+    /// goal column of the `obs x goal` cosine matrix, without storing the matrix.
+    ///
+    /// The matcher's 256 x 256 x 64 product is most of its time. The goal's descriptors are
+    /// transposed once into tiles of 8 or 16 columns (64 KiB on the stack), so a tile of 4 observation
+    /// rows x 8 or 16 goal columns is a broadcast-multiply-add over `d` with the whole tile in
+    /// vector registers and no horizontal sums. Each similarity is still summed over `k = 0..d`
+    /// in order from 0.0, as the definition: the values are bit-identical to plain loops.
+    best_cosines,
+    best_cosines_avx2,
+    best_cosines_tiled,
+    (u16, f32)
+);
 
 /// [`best_cosines`] with tiles of `R` observation rows x `C` goal columns (`C` divides
 /// [`MAX_KEYPOINTS`]). Inlined into each caller so it is compiled for its target features.
@@ -365,47 +395,21 @@ fn best_cosines_tiled<const R: usize, const C: usize>(
     if no == 0 || ng == 0 {
         return;
     }
-    // The goal's descriptors by tile of C columns, each tile `MAX_DESC_DIM x C` and
-    // contiguous (a `d x n` layout with rows 1 KiB apart thrashed L1: every row of a tile
-    // fell in the same few cache sets). Columns past ng stay zero and never win (below).
     let mut gt = [0.0f32; MAX_KEYPOINTS * MAX_DESC_DIM];
-    for (j, kg) in goal.keypoints.iter().enumerate() {
-        let tile = &mut gt[(j / C) * MAX_DESC_DIM * C..][..MAX_DESC_DIM * C];
-        for k in 0..d {
-            tile[k * C + j % C] = kg.desc[k];
-        }
-    }
+    goal_tiles::<C>(goal, d, &mut gt);
     let ng_tiles = ng.div_ceil(C) * C;
     // Column bests, updated with branch-free selects (vectorised).
     let mut col_v = [f32::NEG_INFINITY; MAX_KEYPOINTS];
     let mut col_i = [0u32; MAX_KEYPOINTS];
     for i0 in (0..no).step_by(R) {
-        // The last tile repeats the last row where `no` is not a multiple of R (its
-        // results are dropped).
-        let rows: [&[f32; MAX_DESC_DIM]; R] =
-            core::array::from_fn(|r| &obs.keypoints[(i0 + r).min(no - 1)].desc);
+        let rows = obs_rows::<R>(obs, i0);
         let nr = R.min(no - i0);
         // Per row and lane, the first maximum over the lane's columns; reduced at the end.
         let mut row_v = [[f32::NEG_INFINITY; C]; R];
         let mut row_i = [[0u32; C]; R];
         for j0 in (0..ng_tiles).step_by(C) {
-            let mut acc = [[0.0f32; C]; R];
-            let tile = &gt[j0 * MAX_DESC_DIM..][..MAX_DESC_DIM * C];
-            for k in 0..d {
-                let g: &[f32; C] = tile[k * C..k * C + C].try_into().expect("C columns");
-                for r in 0..R {
-                    let o = rows[r][k];
-                    for c in 0..C {
-                        acc[r][c] += o * g[c];
-                    }
-                }
-            }
             // Padding columns can never win.
-            for a in acc.iter_mut() {
-                for v in a[ng.min(j0 + C) - j0..].iter_mut() {
-                    *v = f32::NEG_INFINITY;
-                }
-            }
+            let acc = tile_sums::<R, C>(&rows, &gt, j0, ng, d, f32::NEG_INFINITY, |o, g| o * g);
             for r in 0..R {
                 for c in 0..C {
                     let (v, better) = (acc[r][c], acc[r][c] > row_v[r][c]);
@@ -685,6 +689,53 @@ pub fn self_supervised_reward(
     cfg.w_match * dn + if success { cfg.r_success } else { 0.0 }
 }
 
+/// Two feature sets of random unit `dim`-d descriptors (`dim <= MAX_DESC_DIM`) for the
+/// matcher's benchmark and tests: the first `shared` of the goal's `n_goal` are noisy
+/// copies of the observation's (so they match), the rest unrelated. Deterministic given
+/// `seed`.
+pub fn synthetic_pair(
+    n_obs: usize,
+    n_goal: usize,
+    shared: usize,
+    dim: usize,
+    seed: u64,
+) -> (Box<Features>, Box<Features>) {
+    let dim = dim.min(MAX_DESC_DIM);
+    let mut s = seed;
+    let mut rnd = move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 40) as f32) / (1u64 << 24) as f32 - 0.5
+    };
+    let mut make = |n: usize, src: Option<&Features>| {
+        let mut f = Features::boxed(160, 120, dim);
+        for i in 0..n.min(MAX_KEYPOINTS) {
+            let mut k = Keypoint {
+                x: (i % 160) as f32,
+                y: (i / 160) as f32,
+                score: 0.5,
+                ..Default::default()
+            };
+            for v in k.desc[..dim].iter_mut() {
+                *v = rnd();
+            }
+            if let Some(src) = src.filter(|s| i < shared && i < s.keypoints.len()) {
+                for (v, o) in k.desc[..dim].iter_mut().zip(&src.keypoints[i].desc[..dim]) {
+                    *v = o + 0.05 * *v;
+                }
+            }
+            let norm = k.desc[..dim].iter().map(|v| v * v).sum::<f32>().sqrt();
+            k.desc[..dim].iter_mut().for_each(|v| *v /= norm);
+            let _ = f.keypoints.push(k);
+        }
+        f
+    };
+    let obs = make(n_obs, None);
+    let goal = make(n_goal, Some(&obs));
+    (obs, goal)
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -798,46 +849,14 @@ mod tests {
         out
     }
 
-    /// Random unit descriptors; `shared` of the goal's are noisy copies of the observation's.
+    /// 16-d random unit descriptors; `shared` of the goal's are noisy copies.
     fn random_pair(
         n_obs: usize,
         n_goal: usize,
         shared: usize,
         seed: u64,
     ) -> (Box<Features>, Box<Features>) {
-        let mut s = seed;
-        let mut rnd = move || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 40) as f32) / (1u64 << 24) as f32 - 0.5
-        };
-        let mut make = |n: usize, src: Option<&Features>| {
-            let mut f = Features::boxed(160, 120, 16);
-            for i in 0..n {
-                let mut k = Keypoint {
-                    x: i as f32,
-                    y: 0.0,
-                    score: 0.5,
-                    ..Default::default()
-                };
-                for v in k.desc[..16].iter_mut() {
-                    *v = rnd();
-                }
-                if let Some(src) = src.filter(|s| i < shared && i < s.keypoints.len()) {
-                    for (v, o) in k.desc[..16].iter_mut().zip(&src.keypoints[i].desc[..16]) {
-                        *v = o + 0.05 * *v;
-                    }
-                }
-                let norm = k.desc[..16].iter().map(|v| v * v).sum::<f32>().sqrt();
-                k.desc[..16].iter_mut().for_each(|v| *v /= norm);
-                f.keypoints.push(k).unwrap();
-            }
-            f
-        };
-        let obs = make(n_obs, None);
-        let goal = make(n_goal, Some(&obs));
-        (obs, goal)
+        synthetic_pair(n_obs, n_goal, shared, 16, seed)
     }
 
     const RULES: [MatchRule; 5] = [

@@ -97,62 +97,39 @@ impl<T: Clock + ?Sized> Clock for &T {
     }
 }
 
-impl<T: Camera + ?Sized> Camera for &mut T {
-    fn resolution(&self) -> (u32, u32) {
-        (**self).resolution()
-    }
-    fn capture(&mut self, out: &mut Frame) -> Result<(), HalError> {
-        (**self).capture(out)
-    }
-}
+/// A borrowed or boxed camera or drive base is the device: every call goes to the one
+/// behind it.
+macro_rules! forward_devices {
+    ($($ty:ty),+) => {$(
+        impl<T: Camera + ?Sized> Camera for $ty {
+            fn resolution(&self) -> (u32, u32) {
+                (**self).resolution()
+            }
+            fn capture(&mut self, out: &mut Frame) -> Result<(), HalError> {
+                (**self).capture(out)
+            }
+        }
 
-impl<T: DriveBase + ?Sized> DriveBase for &mut T {
-    fn execute(&mut self, action: Action) -> Result<(), HalError> {
-        (**self).execute(action)
-    }
-    fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
-        (**self).poll_motion(now)
-    }
-    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
-        (**self).keep_alive(now)
-    }
-    fn stop(&mut self) -> Result<(), HalError> {
-        (**self).stop()
-    }
-    fn status(&mut self) -> BaseStatus {
-        (**self).status()
-    }
-    fn motion_timeout(&self) -> Duration {
-        (**self).motion_timeout()
-    }
+        impl<T: DriveBase + ?Sized> DriveBase for $ty {
+            fn execute(&mut self, action: Action) -> Result<(), HalError> {
+                (**self).execute(action)
+            }
+            fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
+                (**self).poll_motion(now)
+            }
+            fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
+                (**self).keep_alive(now)
+            }
+            fn stop(&mut self) -> Result<(), HalError> {
+                (**self).stop()
+            }
+            fn status(&mut self) -> BaseStatus {
+                (**self).status()
+            }
+            fn motion_timeout(&self) -> Duration {
+                (**self).motion_timeout()
+            }
+        }
+    )+};
 }
-
-impl<T: Camera + ?Sized> Camera for Box<T> {
-    fn resolution(&self) -> (u32, u32) {
-        (**self).resolution()
-    }
-    fn capture(&mut self, out: &mut Frame) -> Result<(), HalError> {
-        (**self).capture(out)
-    }
-}
-
-impl<T: DriveBase + ?Sized> DriveBase for Box<T> {
-    fn execute(&mut self, action: Action) -> Result<(), HalError> {
-        (**self).execute(action)
-    }
-    fn poll_motion(&mut self, now: Instant) -> Result<Option<MotionReport>, HalError> {
-        (**self).poll_motion(now)
-    }
-    fn keep_alive(&mut self, now: Instant) -> Result<(), HalError> {
-        (**self).keep_alive(now)
-    }
-    fn stop(&mut self) -> Result<(), HalError> {
-        (**self).stop()
-    }
-    fn status(&mut self) -> BaseStatus {
-        (**self).status()
-    }
-    fn motion_timeout(&self) -> Duration {
-        (**self).motion_timeout()
-    }
-}
+forward_devices!(&mut T, Box<T>);

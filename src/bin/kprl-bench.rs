@@ -18,7 +18,6 @@ use anyhow::{Context as _, Result};
 use clap::{Parser, Subcommand};
 use kprl::bench::{quantile, RawModel, SimBench};
 use runtime::config::Config;
-use runtime::features::Features;
 use runtime::hal::DriveBase as _;
 use runtime::stats::{fmt_ns, LoopStats, Stage};
 use serde_json::json;
@@ -673,45 +672,6 @@ fn profile(file: &Path, iters: usize, top: usize) -> Result<()> {
     Ok(())
 }
 
-/// Two feature sets of `k` random unit `MAX_DESC_DIM`-d descriptors; the first half of the
-/// goal's are noisy copies of the observation's (so they match), the rest unrelated.
-fn random_features(k: usize, seed: u64) -> (Box<Features>, Box<Features>) {
-    use runtime::features::{Keypoint, MAX_DESC_DIM};
-    let mut s = seed;
-    let mut rnd = move || {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((s >> 40) as f32) / (1u64 << 24) as f32 - 0.5
-    };
-    let mut make = |src: Option<&Features>| {
-        let mut f = Features::boxed(160, 120, MAX_DESC_DIM);
-        for i in 0..k {
-            let mut kp = Keypoint {
-                x: (i % 160) as f32,
-                y: (i / 160) as f32,
-                score: 0.5,
-                ..Default::default()
-            };
-            for v in kp.desc.iter_mut() {
-                *v = rnd();
-            }
-            if let Some(src) = src.filter(|_| i < k / 2) {
-                for (v, o) in kp.desc.iter_mut().zip(&src.keypoints[i].desc) {
-                    *v = o + 0.05 * *v;
-                }
-            }
-            let n = kp.desc.iter().map(|v| v * v).sum::<f32>().sqrt();
-            kp.desc.iter_mut().for_each(|v| *v /= n);
-            let _ = f.keypoints.push(kp);
-        }
-        f
-    };
-    let obs = make(None);
-    let goal = make(Some(&obs));
-    (obs, goal)
-}
-
 fn match_bench(k: usize, rule: &str, iters: usize, json: bool) -> Result<()> {
     use runtime::features::{
         match_features, DescriptorCode, MatchRule, MatchSet, MAX_DESC_DIM, MAX_KEYPOINTS,
@@ -720,7 +680,7 @@ fn match_bench(k: usize, rule: &str, iters: usize, json: bool) -> Result<()> {
         (1..=MAX_KEYPOINTS).contains(&k),
         "--keypoints {k}: allowed 1..={MAX_KEYPOINTS}"
     );
-    let (obs, goal) = random_features(k, 11);
+    let (obs, goal) = runtime::features::synthetic_pair(k, k, k / 2, MAX_DESC_DIM, 11);
     let code = DescriptorCode::default_for(MAX_DESC_DIM);
     let rule = match rule {
         "cosine" => MatchRule::default(),

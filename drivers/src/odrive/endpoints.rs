@@ -32,39 +32,33 @@ pub struct KnownFirmware {
 
 /// The ids kprl knows, quoted from each version's `flat_endpoints.json`.
 pub const KNOWN_FIRMWARE: &[KnownFirmware] = &[
-    KnownFirmware {
-        board: "ODrive S1",
-        hardware: [5, 2, 0],
-        firmware: [0, 6, 9],
-        watchdog_timeout: 208,
-        enable_watchdog: 209,
-        source: "github.com/bnlerner/beachbot env/motor_configs/flat_endpoints.json @ bdc13baf (fw 0.6.9, hw 5.2.0, crc 64523)",
-    },
-    KnownFirmware {
-        board: "ODrive S1",
-        hardware: [5, 2, 0],
-        firmware: [0, 6, 10],
-        watchdog_timeout: 213,
-        enable_watchdog: 214,
-        source: "github.com/Robbuss/odrive-can backend/joints/odrive/config/flat_endpoints.json @ 032df4fa (fw 0.6.10, hw 5.2.0, crc 33632)",
-    },
-    KnownFirmware {
-        board: "ODrive S1",
-        hardware: [5, 2, 0],
-        firmware: [0, 6, 11],
-        watchdog_timeout: 233,
-        enable_watchdog: 234,
-        source: "github.com/AwokeKnowing/anglerdroid anglerdroidv2/flat_endpoints.json @ 145f4020 (fw 0.6.11-1, hw 5.2.0, crc 52326)",
-    },
-    KnownFirmware {
-        board: "ODrive Micro",
-        hardware: [6, 2, 0],
-        firmware: [0, 6, 10],
-        watchdog_timeout: 200,
-        enable_watchdog: 201,
-        source: "github.com/SlimeVR/SlimeVR-Testing-Gyro flat_endpoints.json @ d399a03c (fw 0.6.10, hw 6.2.0, crc 40541)",
-    },
+    known("ODrive S1", [5, 2, 0], [0, 6, 9], (208, 209),
+        "github.com/bnlerner/beachbot env/motor_configs/flat_endpoints.json @ bdc13baf (fw 0.6.9, hw 5.2.0, crc 64523)"),
+    known("ODrive S1", [5, 2, 0], [0, 6, 10], (213, 214),
+        "github.com/Robbuss/odrive-can backend/joints/odrive/config/flat_endpoints.json @ 032df4fa (fw 0.6.10, hw 5.2.0, crc 33632)"),
+    known("ODrive S1", [5, 2, 0], [0, 6, 11], (233, 234),
+        "github.com/AwokeKnowing/anglerdroid anglerdroidv2/flat_endpoints.json @ 145f4020 (fw 0.6.11-1, hw 5.2.0, crc 52326)"),
+    known("ODrive Micro", [6, 2, 0], [0, 6, 10], (200, 201),
+        "github.com/SlimeVR/SlimeVR-Testing-Gyro flat_endpoints.json @ d399a03c (fw 0.6.10, hw 6.2.0, crc 40541)"),
 ];
+
+/// One row of [`KNOWN_FIRMWARE`]: `ids` is (`watchdog_timeout`, `enable_watchdog`).
+const fn known(
+    board: &'static str,
+    hardware: [u8; 3],
+    firmware: [u8; 3],
+    ids: (u16, u16),
+    source: &'static str,
+) -> KnownFirmware {
+    KnownFirmware {
+        board,
+        hardware,
+        firmware,
+        watchdog_timeout: ids.0,
+        enable_watchdog: ids.1,
+        source,
+    }
+}
 
 /// The known ids of `firmware` on `hardware`, if kprl has them.
 pub fn lookup(hardware: [u8; 3], firmware: [u8; 3]) -> Option<&'static KnownFirmware> {

@@ -68,6 +68,16 @@ impl SimFirmware {
             enable_watchdog_id: k.enable_watchdog,
         }
     }
+
+    /// The watchdog set-up a host configures this build with (`can.drive_watchdog_*`).
+    pub const fn endpoints(&self) -> super::WatchdogEndpoints {
+        super::WatchdogEndpoints {
+            firmware: self.version,
+            hardware: Some(self.hardware),
+            watchdog_timeout: self.watchdog_timeout_id,
+            enable_watchdog: self.enable_watchdog_id,
+        }
+    }
 }
 
 /// Settings of one simulated node.
@@ -592,6 +602,31 @@ mod tests {
             .unwrap();
     }
 
+    /// An RxSdo: `opcode` 1 writes `value` (raw bits) to `endpoint`, 0 reads it.
+    fn send_sdo(host: &mut InProcPort, c: &Codec, opcode: u8, endpoint: u16, value: u32) {
+        send(
+            host,
+            c,
+            Msg::RxSdo {
+                opcode,
+                endpoint,
+                value,
+            },
+        );
+    }
+
+    /// Commands `vel_rev_s` with no torque feed-forward.
+    fn send_vel(host: &mut InProcPort, c: &Codec, vel_rev_s: f32) {
+        send(
+            host,
+            c,
+            Msg::SetInputVel {
+                vel_rev_s,
+                torque_ff_nm: 0.0,
+            },
+        );
+    }
+
     fn run(clock: &SimClock, node: &mut SimOdriveNode<InProcPort>, ms: u64) {
         for _ in 0..ms {
             clock.advance(Duration::from_millis(1));
@@ -611,14 +646,7 @@ mod tests {
                 input_mode: 2,
             },
         );
-        send(
-            &mut host,
-            &c,
-            Msg::SetInputVel {
-                vel_rev_s: 2.0,
-                torque_ff_nm: 0.0,
-            },
-        );
+        send_vel(&mut host, &c, 2.0);
         run(&clock, &mut node, 50);
         assert_eq!(node.axis_state(), 8);
         // 20 turns/s² ramp: 2 turns/s reached after 0.1 s, so still ramping at 50 ms.
@@ -628,14 +656,7 @@ mod tests {
             node.vel_rev_s()
         );
         for _ in 0..5 {
-            send(
-                &mut host,
-                &c,
-                Msg::SetInputVel {
-                    vel_rev_s: 2.0,
-                    torque_ff_nm: 0.0,
-                },
-            );
+            send_vel(&mut host, &c, 2.0);
             run(&clock, &mut node, 50);
         }
         assert!((node.vel_rev_s() - 2.0).abs() < 1e-9);
@@ -651,14 +672,7 @@ mod tests {
     fn watchdog_trips_when_host_goes_silent() {
         let (clock, _bus, mut host, mut node, c) = setup();
         send(&mut host, &c, Msg::SetAxisState { state: 8 });
-        send(
-            &mut host,
-            &c,
-            Msg::SetInputVel {
-                vel_rev_s: 1.0,
-                torque_ff_nm: 0.0,
-            },
-        );
+        send_vel(&mut host, &c, 1.0);
         run(&clock, &mut node, 150);
         assert_eq!(node.axis_error(), 0);
         assert!(node.vel_rev_s() > 0.9);
@@ -736,51 +750,11 @@ mod tests {
         let (clock, _bus, mut host, mut node, c) = setup();
         let fw = node.config().firmware;
         // A wrong id: ignored, and a read there is never answered.
-        send(
-            &mut host,
-            &c,
-            Msg::RxSdo {
-                opcode: 1,
-                endpoint: 0x77,
-                value: 0,
-            },
-        );
-        send(
-            &mut host,
-            &c,
-            Msg::RxSdo {
-                opcode: 0,
-                endpoint: 0x77,
-                value: 0,
-            },
-        );
-        send(
-            &mut host,
-            &c,
-            Msg::RxSdo {
-                opcode: 1,
-                endpoint: fw.watchdog_timeout_id,
-                value: 0.05f32.to_bits(),
-            },
-        );
-        send(
-            &mut host,
-            &c,
-            Msg::RxSdo {
-                opcode: 1,
-                endpoint: fw.enable_watchdog_id,
-                value: 1,
-            },
-        );
-        send(
-            &mut host,
-            &c,
-            Msg::RxSdo {
-                opcode: 0,
-                endpoint: fw.watchdog_timeout_id,
-                value: 0,
-            },
-        );
+        send_sdo(&mut host, &c, 1, 0x77, 0);
+        send_sdo(&mut host, &c, 0, 0x77, 0);
+        send_sdo(&mut host, &c, 1, fw.watchdog_timeout_id, 0.05f32.to_bits());
+        send_sdo(&mut host, &c, 1, fw.enable_watchdog_id, 1);
+        send_sdo(&mut host, &c, 0, fw.watchdog_timeout_id, 0);
         run(&clock, &mut node, 3);
         assert_eq!(node.watchdog(), Some(Duration::from_secs_f32(0.05)));
         assert_eq!(node.sdo_writes(), 2);
