@@ -165,6 +165,16 @@ fn recipe_stages_chain_and_resume_skips_finished_ones() {
     }
 
     let edited = text.replace("w_match = 0.2", "w_match = 0.3");
+    // --dry-run reports each stage against the folder and trains nothing.
+    let o = train_recipe(&d, &edited, &["--seed", "7", "--dry-run"]);
+    let so = stdout(&o);
+    assert!(
+        !o.status.success()
+            && so.contains("stage \"first\" is done")
+            && so.contains("env.reward_cfg.w_match"),
+        "{so}{}",
+        stderr(&o)
+    );
     let o = train_recipe(&d, &edited, &["--seed", "7", "--resume"]);
     let se = stderr(&o);
     assert!(

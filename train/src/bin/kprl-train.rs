@@ -118,6 +118,10 @@ struct TrainArgs {
     /// No progress bar (log lines instead), e.g. when writing to a file.
     #[arg(long)]
     no_progress: bool,
+    /// Check the recipe against --out and print what each stage would do (start, resume,
+    /// done, or differ from the config it was trained with); trains and writes nothing.
+    #[arg(long, requires = "config")]
+    dry_run: bool,
 }
 
 #[derive(clap::Args)]
@@ -702,7 +706,7 @@ fn train(a: TrainArgs) -> Result<()> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("reading the recipe {}", path.display()))?;
     let recipe = Recipe::from_toml_str(&text, &path.display().to_string())?;
-    if !a.resume {
+    if !a.resume && !a.dry_run {
         // Refused before anything runs: a finished stage is hours of training.
         if let Some(d) = recipe
             .stage
@@ -717,10 +721,13 @@ fn train(a: TrainArgs) -> Result<()> {
             );
         }
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    // The recipe beside its stages, so the folder says how it was made.
-    std::fs::write(a.out.join("recipe.toml"), &text)
-        .with_context(|| format!("writing {}", a.out.join("recipe.toml").display()))?;
+    if !a.dry_run {
+        std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+        // The recipe beside its stages, so the folder says how it was made.
+        std::fs::write(a.out.join("recipe.toml"), &text)
+            .with_context(|| format!("writing {}", a.out.join("recipe.toml").display()))?;
+    }
+    let mut differing = 0;
     for (i, stage) in recipe.stage.iter().enumerate() {
         let dir = a.out.join(&stage.name);
         let envs = stage_environments(stage)?;
@@ -728,30 +735,50 @@ fn train(a: TrainArgs) -> Result<()> {
         let init = stage.init_from.as_ref().map(|n| a.out.join(n));
         let seed = a.seed + stage.seed_offset.unwrap_or(i as u64);
         let cfg = stage.train_config(global_dim, seed, init);
-        let resume = a.resume && dir.join("train_state.json").exists();
-        if resume {
+        let existing = dir.join("train_state.json").exists();
+        let mut status = format!("starts fresh, {} frames", cfg.frames);
+        if existing {
             let saved = saved_config(&dir)?;
             let diff =
                 config_differences(&serde_json::to_value(&saved)?, &serde_json::to_value(&cfg)?);
             if !diff.is_empty() {
-                bail!(
+                let msg = format!(
                     "stage {:?}: {} was trained with another config (differs in {}); restore \
                      the recipe and --seed it ran with, or choose another --out",
                     stage.name,
                     dir.display(),
                     diff.join(", ")
                 );
+                if !a.dry_run {
+                    bail!(msg);
+                }
+                println!("{msg}");
+                differing += 1;
+                continue;
             }
             let state = saved_state(&dir)?;
             if state.frames >= saved.frames && dir.join("policy.onnx").exists() {
-                eprintln!(
-                    "kprl-train: stage {:?} is done ({} frames in {})",
+                let msg = format!(
+                    "stage {:?} is done ({} frames in {})",
                     stage.name,
                     state.frames,
                     dir.display()
                 );
+                if a.dry_run {
+                    println!("{msg}");
+                } else {
+                    eprintln!("kprl-train: {msg}");
+                }
                 continue;
             }
+            status = format!(
+                "resumes at {} of {} frames (config matches)",
+                state.frames, saved.frames
+            );
+        }
+        if a.dry_run {
+            println!("stage {:?} in {}: {status}", stage.name, dir.display());
+            continue;
         }
         eprintln!(
             "kprl-train: stage {} of {}, {:?}, into {}",
@@ -764,10 +791,16 @@ fn train(a: TrainArgs) -> Result<()> {
             cfg,
             &dir,
             envs,
-            resume,
+            a.resume && existing,
             (stage.checkpoint_every, stage.snapshot_every),
             a.no_progress,
         )?;
+    }
+    if differing > 0 {
+        bail!(
+            "{differing} stage(s) differ from the runs in {}",
+            a.out.display()
+        );
     }
     Ok(())
 }
