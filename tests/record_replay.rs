@@ -21,7 +21,7 @@ const STEPS: u32 = 60;
 
 /// `kprl-run --backend replay --input path`, which must succeed: its stdout.
 fn replay_ok(path: &Path) -> String {
-    let o = kprl_run(&["--backend", "replay", "--input", path.to_str().unwrap()]);
+    let o = replay(&path, &[]);
     assert!(
         o.status.success(),
         "{}\n{}",
@@ -33,6 +33,13 @@ fn replay_ok(path: &Path) -> String {
 
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
+}
+
+/// `kprl-run --backend replay --input INPUT EXTRA...`.
+fn replay(input: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["--backend", "replay", "--input", input.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    kprl_run(&args)
 }
 
 fn tmp_dir() -> PathBuf {
@@ -250,14 +257,7 @@ fn replay_reproduces_every_recorded_action() {
     let steps = r.summary["episodes"][0]["steps"].as_u64().unwrap();
     let dropped = r.summary["recording"]["steps_dropped"].as_u64().unwrap();
     let json = tmp_dir().join("replay.json");
-    let o = kprl_run(&[
-        "--backend",
-        "replay",
-        "--input",
-        r.path.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+    let o = replay(&r.path, &["--json", json.to_str().unwrap()]);
     println!("{}", text(&o.stdout));
     assert!(o.status.success(), "replay: {}", text(&o.stderr));
     let rep: Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
@@ -279,14 +279,7 @@ fn replay_with_other_settings_reports_the_divergence_with_exit_5() {
     let cfg = tmp_dir().join("other.toml");
     // A much stricter matcher: fewer matches, so n_match (and so the actions) differ.
     std::fs::write(&cfg, "[control]\nmatch_min_cosine = 0.995\n").unwrap();
-    let o = kprl_run(&[
-        "--backend",
-        "replay",
-        "--input",
-        r.path.to_str().unwrap(),
-        "--config",
-        cfg.to_str().unwrap(),
-    ]);
+    let o = replay(&r.path, &["--config", cfg.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(5), "{}", text(&o.stderr));
     let err = text(&o.stderr);
     assert!(
@@ -325,14 +318,7 @@ fn replay_of_a_sampled_run_draws_the_same_actions() {
     ]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let json = dir.join("sampled-replay.json");
-    let o = kprl_run(&[
-        "--backend",
-        "replay",
-        "--input",
-        path.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+    let o = replay(&path, &["--json", json.to_str().unwrap()]);
     assert!(o.status.success(), "replay: {}", text(&o.stderr));
     let rep: Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert!(rep["compared"].as_u64().unwrap() >= 40, "{rep}");
@@ -344,21 +330,14 @@ fn replay_of_a_sampled_run_draws_the_same_actions() {
         "[control]\naction_selection = \"sample\"\naction_seed = 12\n",
     )
     .unwrap();
-    let o = kprl_run(&[
-        "--backend",
-        "replay",
-        "--input",
-        path.to_str().unwrap(),
-        "--config",
-        other.to_str().unwrap(),
-    ]);
+    let o = replay(&path, &["--config", other.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(5), "{}", text(&o.stderr));
 }
 
 #[test]
 fn replay_of_a_missing_or_corrupt_file_names_it_and_exits_2() {
     let missing = tmp_dir().join("does-not-exist.mcap");
-    let o = kprl_run(&["--backend", "replay", "--input", missing.to_str().unwrap()]);
+    let o = replay(&missing, &[]);
     assert_eq!(o.status.code(), Some(2));
     let e = text(&o.stderr);
     assert!(
@@ -369,7 +348,7 @@ fn replay_of_a_missing_or_corrupt_file_names_it_and_exits_2() {
 
     let junk = tmp_dir().join("junk.mcap");
     std::fs::write(&junk, b"this is not an mcap file at all").unwrap();
-    let o = kprl_run(&["--backend", "replay", "--input", junk.to_str().unwrap()]);
+    let o = replay(&junk, &[]);
     assert_eq!(o.status.code(), Some(2));
     let e = text(&o.stderr);
     assert!(
@@ -381,7 +360,7 @@ fn replay_of_a_missing_or_corrupt_file_names_it_and_exits_2() {
     let bytes = std::fs::read(&recorded().path).unwrap();
     let cut = tmp_dir().join("cut.mcap");
     std::fs::write(&cut, &bytes[..200.min(bytes.len())]).unwrap();
-    let o = kprl_run(&["--backend", "replay", "--input", cut.to_str().unwrap()]);
+    let o = replay(&cut, &[]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o.stderr));
     assert!(text(&o.stderr).contains("cut.mcap"), "{}", text(&o.stderr));
     assert!(!text(&o.stderr).contains("panicked"));
