@@ -21,7 +21,7 @@ const STEPS: u32 = 60;
 
 /// `kprl-run --backend replay --input path`, which must succeed: its stdout.
 fn replay_ok(path: &Path) -> String {
-    let o = replay(&path, &[]);
+    let o = replay(path, &[]);
     assert!(
         o.status.success(),
         "{}\n{}",
