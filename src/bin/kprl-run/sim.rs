@@ -128,16 +128,26 @@ pub fn capture_goal(args: &Args, cfg: &Config, path: &std::path::Path) -> Result
 /// `--can-log`: one buffered file shared by the run's buses (a new scene makes a new bus).
 /// Each bus flushes it when its last handle drops, which also happens while unwinding.
 ///
-/// The file only ever receives whole lines: a candump line arrives in several `write`
-/// calls, and a buffer flushed between two of them would leave a cut line in the file of a
-/// killed run. Pending bytes wait in `line` until their newline; whole lines go to the
-/// buffer, which is flushed at least every [`CAN_LOG_FLUSH`] (on a line boundary), so a
-/// SIGKILL loses at most that much of the log and never leaves half a line.
+/// The file only ever receives whole lines, so a killed run leaves a log that candump readers
+/// take as it is:
+/// - A candump line arrives in several `write` calls. Pending bytes wait in `line` until
+///   their newline; only whole lines go to the buffer, which is written out at least every
+///   [`CAN_LOG_FLUSH`], so a SIGKILL loses at most that much of the log.
+/// - Linux can cut one `write(2)` short when a fatal signal arrives: it checks for one
+///   before copying each page of the file. So the buffer goes out in pieces that each stay
+///   inside one page and end on a line ([`CanLogInner::write_out`]); a line that crosses a
+///   page boundary goes out alone. Only a kill within the copy of that one line, between
+///   its two pages, can still cut it. (A killed run that wrote 64 KiB at a time left a log
+///   of exactly 163,840 bytes, 40 pages, ending in half a line.)
 #[derive(Clone)]
 struct CanLog(Arc<Mutex<CanLogInner>>);
 
 struct CanLogInner {
-    out: std::io::BufWriter<std::fs::File>,
+    file: std::fs::File,
+    /// Bytes written to `file` so far: where the next write lands in its page.
+    written: u64,
+    /// Whole lines not yet written.
+    buf: Vec<u8>,
     /// Bytes of the line being written (no newline yet).
     line: Vec<u8>,
     flushed_at: std::time::Instant,
@@ -145,13 +155,19 @@ struct CanLogInner {
 
 /// Longest time whole lines of `--can-log` wait in memory.
 const CAN_LOG_FLUSH: std::time::Duration = std::time::Duration::from_millis(100);
+/// Whole lines kept in memory before they are written out regardless of the time.
+const CAN_LOG_BUFFER: usize = 1 << 16;
+/// The granularity at which the kernel may cut a write short.
+const PAGE: u64 = 4096;
 
 impl CanLog {
     fn create(path: &std::path::Path) -> anyhow::Result<Self> {
-        let f = std::fs::File::create(path)
+        let file = std::fs::File::create(path)
             .with_context(|| format!("--can-log: creating {}", path.display()))?;
         Ok(CanLog(Arc::new(Mutex::new(CanLogInner {
-            out: std::io::BufWriter::with_capacity(1 << 16, f),
+            file,
+            written: 0,
+            buf: Vec::with_capacity(CAN_LOG_BUFFER + 256),
             line: Vec::with_capacity(128),
             flushed_at: std::time::Instant::now(),
         }))))
@@ -161,26 +177,118 @@ impl CanLog {
     }
 }
 
+impl CanLogInner {
+    fn write_out(&mut self) -> std::io::Result<()> {
+        write_in_pages(&mut self.file, &mut self.written, &self.buf)?;
+        self.buf.clear();
+        self.flushed_at = std::time::Instant::now();
+        Ok(())
+    }
+}
+
+/// Writes `lines` (whole lines) to `out`, whose next byte lands at offset `written`, in
+/// pieces that each stay inside one [`PAGE`] and end on a line, except a single line that
+/// crosses a page boundary, which goes out alone.
+fn write_in_pages(out: &mut impl Write, written: &mut u64, lines: &[u8]) -> std::io::Result<()> {
+    let mut start = 0;
+    while start < lines.len() {
+        let rest = &lines[start..];
+        let room = (PAGE - *written % PAGE) as usize;
+        let take = if rest.len() <= room {
+            rest.len()
+        } else {
+            match rest[..room].iter().rposition(|&b| b == b'\n') {
+                Some(end) => end + 1,
+                None => rest
+                    .iter()
+                    .position(|&b| b == b'\n')
+                    .map_or(rest.len(), |end| end + 1),
+            }
+        };
+        out.write_all(&rest[..take])?;
+        *written += take as u64;
+        start += take;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every write either stays inside one page and ends on a line, or is one line alone;
+    /// together they are the input, in order.
+    #[test]
+    fn can_log_writes_stay_inside_pages_or_are_one_line() {
+        struct Writes(Vec<(u64, Vec<u8>)>, u64);
+        impl Write for Writes {
+            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+                self.0.push((self.1, b.to_vec()));
+                self.1 += b.len() as u64;
+                Ok(b.len())
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let mut text = Vec::new();
+        for i in 0..3000u32 {
+            text.extend_from_slice(
+                format!("({i}.000000) can0 00D#{}\n", "AB".repeat((i % 9) as usize)).as_bytes(),
+            );
+        }
+        let mut w = Writes(Vec::new(), 0);
+        let mut written = 0;
+        // In three calls of whole lines, as successive flushes would.
+        let cuts = [0, 17_001, 40_003, text.len()].map(|c| {
+            if c == 0 || c == text.len() {
+                c
+            } else {
+                c + text[c..].iter().position(|&b| b == b'\n').unwrap() + 1
+            }
+        });
+        for pair in cuts.windows(2) {
+            write_in_pages(&mut w, &mut written, &text[pair[0]..pair[1]]).unwrap();
+        }
+        assert_eq!(written, text.len() as u64);
+        let joined: Vec<u8> = w.0.iter().flat_map(|(_, b)| b.clone()).collect();
+        assert_eq!(joined, text);
+        let mut crossing = 0;
+        for (at, b) in &w.0 {
+            assert_eq!(b.last(), Some(&b'\n'), "a write ends on a line");
+            let same_page = at / PAGE == (at + b.len() as u64 - 1) / PAGE;
+            let one_line = b.iter().filter(|&&c| c == b'\n').count() == 1;
+            assert!(
+                same_page || one_line,
+                "a {}-byte write at {at} crosses a page",
+                b.len()
+            );
+            crossing += !same_page as usize;
+        }
+        assert!(
+            crossing > 10,
+            "the lines do cross page boundaries: {crossing}"
+        );
+    }
+}
+
 impl Write for CanLog {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
         let mut g = self.lock();
         let g = &mut *g;
         g.line.extend_from_slice(buf);
         if let Some(end) = g.line.iter().rposition(|&b| b == b'\n') {
-            g.out.write_all(&g.line[..=end])?;
+            g.buf.extend_from_slice(&g.line[..=end]);
             g.line.drain(..=end);
-            if g.flushed_at.elapsed() >= CAN_LOG_FLUSH {
-                g.out.flush()?;
-                g.flushed_at = std::time::Instant::now();
+            if g.buf.len() >= CAN_LOG_BUFFER || g.flushed_at.elapsed() >= CAN_LOG_FLUSH {
+                g.write_out()?;
             }
         }
         Ok(buf.len())
     }
     /// Writes out the whole lines (a partial line stays pending until its newline).
     fn flush(&mut self) -> std::io::Result<()> {
-        let mut g = self.lock();
-        g.flushed_at = std::time::Instant::now();
-        g.out.flush()
+        self.lock().write_out()
     }
 }
 
