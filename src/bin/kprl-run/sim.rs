@@ -212,66 +212,6 @@ fn write_in_pages(out: &mut impl Write, written: &mut u64, lines: &[u8]) -> std:
     Ok(())
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Every write either stays inside one page and ends on a line, or is one line alone;
-    /// together they are the input, in order.
-    #[test]
-    fn can_log_writes_stay_inside_pages_or_are_one_line() {
-        struct Writes(Vec<(u64, Vec<u8>)>, u64);
-        impl Write for Writes {
-            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
-                self.0.push((self.1, b.to_vec()));
-                self.1 += b.len() as u64;
-                Ok(b.len())
-            }
-            fn flush(&mut self) -> std::io::Result<()> {
-                Ok(())
-            }
-        }
-        let mut text = Vec::new();
-        for i in 0..3000u32 {
-            text.extend_from_slice(
-                format!("({i}.000000) can0 00D#{}\n", "AB".repeat((i % 9) as usize)).as_bytes(),
-            );
-        }
-        let mut w = Writes(Vec::new(), 0);
-        let mut written = 0;
-        // In three calls of whole lines, as successive flushes would.
-        let cuts = [0, 17_001, 40_003, text.len()].map(|c| {
-            if c == 0 || c == text.len() {
-                c
-            } else {
-                c + text[c..].iter().position(|&b| b == b'\n').unwrap() + 1
-            }
-        });
-        for pair in cuts.windows(2) {
-            write_in_pages(&mut w, &mut written, &text[pair[0]..pair[1]]).unwrap();
-        }
-        assert_eq!(written, text.len() as u64);
-        let joined: Vec<u8> = w.0.iter().flat_map(|(_, b)| b.clone()).collect();
-        assert_eq!(joined, text);
-        let mut crossing = 0;
-        for (at, b) in &w.0 {
-            assert_eq!(b.last(), Some(&b'\n'), "a write ends on a line");
-            let same_page = at / PAGE == (at + b.len() as u64 - 1) / PAGE;
-            let one_line = b.iter().filter(|&&c| c == b'\n').count() == 1;
-            assert!(
-                same_page || one_line,
-                "a {}-byte write at {at} crosses a page",
-                b.len()
-            );
-            crossing += !same_page as usize;
-        }
-        assert!(
-            crossing > 10,
-            "the lines do cross page boundaries: {crossing}"
-        );
-    }
-}
-
 impl Write for CanLog {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
         let mut g = self.lock();
@@ -759,5 +699,65 @@ fn sim_config(args: &Args, width: u32, height: u32) -> SimConfig {
         noise: true,
         seed: args.seed,
         ..SimConfig::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every write either stays inside one page and ends on a line, or is one line alone;
+    /// together they are the input, in order.
+    #[test]
+    fn can_log_writes_stay_inside_pages_or_are_one_line() {
+        struct Writes(Vec<(u64, Vec<u8>)>, u64);
+        impl Write for Writes {
+            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+                self.0.push((self.1, b.to_vec()));
+                self.1 += b.len() as u64;
+                Ok(b.len())
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let mut text = Vec::new();
+        for i in 0..3000u32 {
+            text.extend_from_slice(
+                format!("({i}.000000) can0 00D#{}\n", "AB".repeat((i % 9) as usize)).as_bytes(),
+            );
+        }
+        let mut w = Writes(Vec::new(), 0);
+        let mut written = 0;
+        // In three calls of whole lines, as successive flushes would.
+        let cuts = [0, 17_001, 40_003, text.len()].map(|c| {
+            if c == 0 || c == text.len() {
+                c
+            } else {
+                c + text[c..].iter().position(|&b| b == b'\n').unwrap() + 1
+            }
+        });
+        for pair in cuts.windows(2) {
+            write_in_pages(&mut w, &mut written, &text[pair[0]..pair[1]]).unwrap();
+        }
+        assert_eq!(written, text.len() as u64);
+        let joined: Vec<u8> = w.0.iter().flat_map(|(_, b)| b.clone()).collect();
+        assert_eq!(joined, text);
+        let mut crossing = 0;
+        for (at, b) in &w.0 {
+            assert_eq!(b.last(), Some(&b'\n'), "a write ends on a line");
+            let same_page = at / PAGE == (at + b.len() as u64 - 1) / PAGE;
+            let one_line = b.iter().filter(|&&c| c == b'\n').count() == 1;
+            assert!(
+                same_page || one_line,
+                "a {}-byte write at {at} crosses a page",
+                b.len()
+            );
+            crossing += !same_page as usize;
+        }
+        assert!(
+            crossing > 10,
+            "the lines do cross page boundaries: {crossing}"
+        );
     }
 }
