@@ -119,6 +119,21 @@ pub struct UpdateStats {
 
 impl UpdateStats {
     pub const CSV_HEADER: &'static str = "update,frames,phase,fps,episodes,success_rate,spl,mean_return,mean_steps,policy_loss,value_loss,entropy,bc_loss,grad_norm,lr,elapsed_s,rollout_s,optimise_s";
+
+    /// `train.csv` as it stood at the checkpoint of `update`: the rows of later updates,
+    /// which a resume from that checkpoint logs again, are dropped (the header and every
+    /// row up to `update` are kept as they are).
+    pub fn csv_up_to(text: &str, update: u64) -> String {
+        let mut out = String::with_capacity(text.len());
+        for (i, line) in text.lines().enumerate() {
+            let row_update = line.split(',').next().and_then(|u| u.parse::<u64>().ok());
+            if i == 0 || row_update.is_some_and(|u| u <= update) {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        out
+    }
     pub fn csv_row(&self) -> String {
         format!(
             "{},{},{},{:.1},{},{:.4},{:.4},{:.4},{:.1},{:.5},{:.5},{:.5},{:.5},{:.4},{:.3e},{:.1},{:.2},{:.2}",
@@ -888,5 +903,21 @@ impl Trainer {
         commit("train_config.json")?;
         commit("train_state.json")?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::UpdateStats;
+
+    #[test]
+    fn a_resumed_log_drops_the_rows_after_its_checkpoint() {
+        let h = UpdateStats::CSV_HEADER;
+        let text = format!("{h}\n1,1024,ppo\n2,2048,ppo\n3,3072,ppo\n");
+        assert_eq!(
+            UpdateStats::csv_up_to(&text, 2),
+            format!("{h}\n1,1024,ppo\n2,2048,ppo\n")
+        );
+        assert_eq!(UpdateStats::csv_up_to(&text, 9), text);
     }
 }

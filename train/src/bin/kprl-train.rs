@@ -892,6 +892,16 @@ fn run_stage(
         }
     );
     let csv_path = dir.join("train.csv");
+    if resume {
+        // Rows logged after the checkpoint are logged again from it: drop them first.
+        let text = std::fs::read_to_string(&csv_path)
+            .with_context(|| format!("reading {}", csv_path.display()))?;
+        std::fs::write(
+            &csv_path,
+            UpdateStats::csv_up_to(&text, trainer.state.update),
+        )
+        .with_context(|| format!("writing {}", csv_path.display()))?;
+    }
     let mut csv = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
