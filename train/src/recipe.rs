@@ -77,6 +77,23 @@ pub enum MatchRuleKind {
     Ratio,
 }
 
+impl MatchRuleKind {
+    /// This rule at `threshold` (default 0.82 for cosine, 0.8 for ratio); `None` when the
+    /// threshold is outside (0, 1].
+    pub fn rule(self, threshold: Option<f32>) -> Option<MatchRule> {
+        let (kind, default) = match self {
+            MatchRuleKind::Cosine => ("cosine", runtime::features::DEFAULT_MIN_COSINE),
+            MatchRuleKind::Ratio => ("ratio", runtime::features::DEFAULT_RATIO),
+        };
+        let t = threshold.unwrap_or(default);
+        if t > 0.0 && t <= 1.0 {
+            MatchRule::from_parts(kind, t)
+        } else {
+            None
+        }
+    }
+}
+
 /// The recipe file: its stages, in the order they run.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -386,16 +403,13 @@ impl Stage {
         );
     }
 
-    /// The matcher the stage names (its threshold checked by [`Recipe::validate`]).
+    /// The matcher the stage names (its threshold checked by [`Recipe::validate`]; an
+    /// unchecked one out of range gives the rule's default).
     pub fn match_rule(&self) -> MatchRule {
-        let (kind, default) = match self.match_rule {
-            MatchRuleKind::Cosine => ("cosine", runtime::features::DEFAULT_MIN_COSINE),
-            MatchRuleKind::Ratio => ("ratio", runtime::features::DEFAULT_RATIO),
-        };
-        let t = self.match_threshold.unwrap_or(default);
-        MatchRule::from_parts(kind, t).unwrap_or_else(|| {
-            MatchRule::from_parts(kind, default).expect("the default threshold is valid")
-        })
+        self.match_rule
+            .rule(self.match_threshold)
+            .or_else(|| self.match_rule.rule(None))
+            .expect("the default threshold is valid")
     }
 
     /// `servo_min_matches`, else the matcher's default.

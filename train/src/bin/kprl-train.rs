@@ -361,15 +361,13 @@ fn environments(
 impl ExtractorArgs {
     /// The matcher the flags name, checked.
     fn match_rule(&self) -> Result<MatchRule> {
-        let (kind, default) = match self.match_rule {
-            MatchRuleKind::Cosine => ("cosine", runtime::features::DEFAULT_MIN_COSINE),
-            MatchRuleKind::Ratio => ("ratio", runtime::features::DEFAULT_RATIO),
-        };
-        let t = self.match_threshold.unwrap_or(default);
-        if !(t > 0.0 && t <= 1.0) {
-            bail!("--match-threshold {t} is out of range: allowed (0, 1]");
+        match self.match_rule.rule(self.match_threshold) {
+            Some(rule) => Ok(rule),
+            None => bail!(
+                "--match-threshold {} is out of range: allowed (0, 1]",
+                self.match_threshold.unwrap_or_default()
+            ),
         }
-        Ok(MatchRule::from_parts(kind, t).expect("known rule"))
     }
 
     /// `--servo-min-matches`, else the matcher's default.
